@@ -1,0 +1,170 @@
+"""Controller files (YAML): load with full validation, save with provenance.
+
+Layout (see docs/controller.md):
+
+    format: movexd-controller/1
+    mode: wop | phi
+    units: {torque: N*m/kg, angle: rad, rate: rad/s}
+    conventions: {flexion_positive: true, theta: pelvis_to_thigh, phi: right_thigh_to_vertical}
+    terms: {<basis name>: <coefficient>, ...}   # left-hip formula, right hip by mirror
+    provenance: {...}                            # free-form record of how it was made
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from movexd.controller import basis
+from movexd.controller.compile import Evaluator, build_evaluator
+
+FORMAT = "movexd-controller/1"
+UNITS = {"torque": "N*m/kg", "angle": "rad", "rate": "rad/s"}
+CONVENTIONS = {"flexion_positive": True, "theta": "pelvis_to_thigh",
+               "phi": "right_thigh_to_vertical"}
+REQUIRED = ("format", "mode", "units", "conventions", "terms", "provenance")
+
+
+class ControllerFileError(ValueError):
+    """A controller file is invalid; the message names the file, the key and what is allowed."""
+
+    def __init__(self, path: str, key: str, problem: str) -> None:
+        self.path, self.key, self.problem = path, key, problem
+        super().__init__(f"{path}: {key}: {problem}")
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A validated controller: mode, one coefficient per basis term (both hips), provenance."""
+
+    mode: str
+    coefficients: dict[str, float]
+    provenance: dict[str, Any] = field(default_factory=dict)
+    path: str | None = None
+
+    @property
+    def nonzero(self) -> dict[str, float]:
+        return {k: v for k, v in self.coefficients.items() if v != 0.0}
+
+    @property
+    def needs_imu(self) -> bool:
+        """True if any nonzero term uses phi or dphi (the thigh IMU)."""
+        return any(basis.get(k).needs_imu for k in self.nonzero)
+
+    @property
+    def inputs(self) -> frozenset[str]:
+        out: set[str] = set()
+        for k in self.nonzero:
+            out |= basis.get(k).inputs
+        return frozenset(out)
+
+    def compile(self) -> Evaluator:
+        """Scalar evaluator (theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi) -> (u_l, u_r)."""
+        return build_evaluator(self.nonzero)
+
+    def evaluate_many(self, theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi):
+        """Vectorised (numpy) output, for tools and tests."""
+        return basis.evaluate_many(self.coefficients, theta_l, theta_r, dtheta_l, dtheta_r,
+                                   phi, dphi)
+
+
+def validate(doc: Any, path: str = "<controller>") -> ControllerSpec:
+    """Check a parsed document and build the spec; raises ControllerFileError."""
+    if not isinstance(doc, Mapping):
+        raise ControllerFileError(path, "<top level>",
+                                  f"expected a mapping with keys {', '.join(REQUIRED)}")
+    for key in REQUIRED:
+        if key not in doc:
+            raise ControllerFileError(path, key, f"missing; required keys: {', '.join(REQUIRED)}")
+    extra = sorted(set(doc) - set(REQUIRED))
+    if extra:
+        raise ControllerFileError(path, str(extra[0]),
+                                  f"unknown key; allowed: {', '.join(REQUIRED)}")
+    if doc["format"] != FORMAT:
+        raise ControllerFileError(path, "format", f"got {doc['format']!r}; allowed: {FORMAT!r}")
+    mode = doc["mode"]
+    if mode not in basis.MODES:
+        raise ControllerFileError(path, "mode", f"got {mode!r}; allowed: {', '.join(basis.MODES)}")
+    _check_fixed(path, "units", doc["units"], UNITS)
+    _check_fixed(path, "conventions", doc["conventions"], CONVENTIONS)
+    terms = doc["terms"]
+    if not isinstance(terms, Mapping) or not terms:
+        raise ControllerFileError(path, "terms", "expected a non-empty mapping name: coefficient")
+    allowed = [t.name for t in basis.mode_terms(mode)]
+    coefficients = {name: 0.0 for name in allowed}
+    for name, value in terms.items():
+        key = f"terms.{name}"
+        if name not in basis.BY_NAME:
+            raise ControllerFileError(path, key, f"unknown basis term; allowed: {', '.join(allowed)}")
+        term = basis.BY_NAME[name]
+        if mode not in term.modes:
+            raise ControllerFileError(
+                path, key, f"uses {'/'.join(sorted(term.inputs & {'phi', 'dphi'}))} (thigh IMU), "
+                f"not allowed in a {mode} controller; allowed: {', '.join(allowed)}")
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ControllerFileError(path, key, f"got {value!r}; expected a finite number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ControllerFileError(path, key, f"got {value!r}; expected a finite number")
+        if term.cls == "diss" and value > 0.0:
+            raise ControllerFileError(path, key, f"got {value!r}; a dissipative term must be <= 0 "
+                                      "(a positive value injects energy)")
+        coefficients[name] = value
+    provenance = doc["provenance"]
+    if not isinstance(provenance, Mapping):
+        raise ControllerFileError(path, "provenance", "expected a mapping")
+    return ControllerSpec(mode=mode, coefficients=coefficients, provenance=dict(provenance),
+                          path=path)
+
+
+def _check_fixed(path: str, key: str, value: Any, expected: Mapping[str, Any]) -> None:
+    if not isinstance(value, Mapping):
+        raise ControllerFileError(path, key, f"expected a mapping {dict(expected)}")
+    for k, want in expected.items():
+        if k not in value:
+            raise ControllerFileError(path, f"{key}.{k}", f"missing; required: {want!r}")
+        if value[k] != want or type(value[k]) is not type(want):
+            raise ControllerFileError(path, f"{key}.{k}", f"got {value[k]!r}; allowed: {want!r}")
+    extra = sorted(set(value) - set(expected))
+    if extra:
+        raise ControllerFileError(path, f"{key}.{extra[0]}",
+                                  f"unknown key; allowed: {', '.join(expected)}")
+
+
+def load_controller(path: str | Path) -> ControllerSpec:
+    """Read and validate a controller file."""
+    p = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as e:
+        raise ControllerFileError(p, "<file>", f"cannot read: {e.strerror or e}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ControllerFileError(p, "<yaml>", f"not valid YAML: {e}") from None
+    return validate(doc, p)
+
+
+def to_document(spec: ControllerSpec) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "mode": spec.mode,
+        "units": dict(UNITS),
+        "conventions": dict(CONVENTIONS),
+        "terms": {k: float(v) for k, v in spec.coefficients.items()},
+        "provenance": spec.provenance,
+    }
+
+
+def save_controller(spec: ControllerSpec, path: str | Path, header: str = "") -> None:
+    """Write a controller file (validated on the way out: it must load back identically)."""
+    doc = to_document(spec)
+    validate(doc, str(path))
+    text = yaml.safe_dump(doc, sort_keys=False, allow_unicode=True, width=100)
+    comment = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines())
+    Path(path).write_text(comment + text, encoding="utf-8")

@@ -1,0 +1,1 @@
+"""movex-fit: fit, cross-validate, evaluate and plot energy-shaping hip controllers."""
