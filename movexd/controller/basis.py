@@ -75,7 +75,8 @@ class BasisTerm:
 
 
 def _names(expr: str) -> frozenset[str]:
-    return frozenset(n.id for n in ast.walk(ast.parse(expr, mode="eval")) if isinstance(n, ast.Name))
+    tree = ast.parse(expr, mode="eval")
+    return frozenset(n.id for n in ast.walk(tree) if isinstance(n, ast.Name))
 
 
 # fmt: off

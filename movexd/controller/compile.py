@@ -32,7 +32,7 @@ class _PowToMul(ast.NodeTransformer):
         if (isinstance(node.op, ast.Pow) and isinstance(node.right, ast.Constant)
                 and node.right.value in (2, 3) and isinstance(node.left, ast.Name)):
             out: ast.expr = node.left
-            for _ in range(node.right.value - 1):
+            for _ in range(int(node.right.value) - 1):  # type: ignore[arg-type]
                 out = ast.BinOp(left=out, op=ast.Mult(), right=ast.Name(node.left.id, ast.Load()))
             return ast.copy_location(out, node)
         return node
@@ -75,7 +75,7 @@ def _names(expr: str) -> set[str]:
 
 
 def build_evaluator(coefficients: Mapping[str, float]) -> Evaluator:
-    """Compile the scalar evaluator: (theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi) -> (u_l, u_r).
+    """Compile the evaluator (theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi) -> (u_l, u_r).
 
     Units: rad, rad/s in; N*m/kg out, flexion positive. The generated source is kept on the
     function as `.source` for inspection.

@@ -100,7 +100,8 @@ def validate(doc: Any, path: str = "<controller>") -> ControllerSpec:
     for name, value in terms.items():
         key = f"terms.{name}"
         if name not in basis.BY_NAME:
-            raise ControllerFileError(path, key, f"unknown basis term; allowed: {', '.join(allowed)}")
+            raise ControllerFileError(path, key,
+                                      f"unknown basis term; allowed: {', '.join(allowed)}")
         term = basis.BY_NAME[name]
         if mode not in term.modes:
             raise ControllerFileError(

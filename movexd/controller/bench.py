@@ -1,0 +1,69 @@
+"""Per-tick cost of the controller evaluation, both hips: python -m movexd.controller.bench
+
+Prints median and p99 in microseconds for the shipped WOP and PHI controllers, compiled (the
+daemon path) and vectorised numpy on a single sample (for comparison). Figures only; nothing is
+asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from firmware_protocol.sim.gait import FourierGait
+from movexd.controller.files import load_controller
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "config" / "controllers"
+
+
+def _time_calls(fn, states, repeat: int, batch: int = 50) -> list[float]:
+    """Per-call times in us, each the mean of `batch` back-to-back calls (timer resolution)."""
+    out = []
+    n = len(states)
+    clock = time.perf_counter_ns
+    for r in range(repeat):
+        s = states[r % n]
+        t0 = clock()
+        for _ in range(batch):
+            fn(*s)
+        out.append((clock() - t0) / batch / 1000.0)
+    return out
+
+
+def _stats(xs: list[float]) -> tuple[float, float]:
+    xs = sorted(xs)
+    return statistics.median(xs), xs[min(len(xs) - 1, int(0.99 * len(xs)))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m movexd.controller.bench")
+    p.add_argument("--dir", default=str(DEFAULT_DIR), help="folder with wop.yaml and phi.yaml")
+    p.add_argument("--repeat", type=int, default=4000)
+    args = p.parse_args(argv)
+    gait = FourierGait(stride_s=1.1)
+    states = []
+    for i in range(500):
+        g = gait.sample(i * 0.0021)
+        states.append((g.theta_l, g.theta_r, g.dtheta_l, g.dtheta_r, g.phi, g.dphi))
+    print(f"{'controller':<10} {'path':<12} {'terms':>5} {'median us':>10} {'p99 us':>8}")
+    for mode in ("wop", "phi"):
+        spec = load_controller(Path(args.dir) / f"{mode}.yaml")
+        compiled = spec.compile()
+        med, p99 = _stats(_time_calls(compiled, states, args.repeat))
+        print(f"{mode:<10} {'compiled':<12} {len(spec.nonzero):>5} {med:>10.2f} {p99:>8.2f}")
+
+        def vectorised(*s, _spec=spec):
+            u_l, u_r = _spec.evaluate_many(*s)
+            return float(u_l[0]), float(u_r[0])
+
+        med, p99 = _stats(_time_calls(vectorised, states, max(200, args.repeat // 20), batch=5))
+        print(f"{mode:<10} {'vectorised':<12} {len(spec.coefficients):>5} {med:>10.2f} "
+              f"{p99:>8.2f}")
+    print("(each sample = mean of a batch of back-to-back calls; both hips per call)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
