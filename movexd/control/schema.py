@@ -1,0 +1,134 @@
+"""Validation of control requests: one schema per op, applied by the server on every request.
+
+The client (movexctl) runs the same checks before sending, but the daemon never trusts it:
+a raw msgpack client gets exactly the same refusals. Limits here are the hardware/physiology
+bounds; the daemon then applies its configured limits (e.g. the LOA maximum) and refuses
+with :class:`movexd.control.Refused`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["MODES", "OPS", "ArgSpec", "SchemaError", "validate_args", "validate_request",
+           "LOA_MIN_PERCENT", "LOA_MAX_PERCENT", "MASS_MIN_KG", "MASS_MAX_KG",
+           "TELEMETRY_MAX_SAMPLES"]
+
+MODES = ("off", "zero", "wop", "phi")
+LOA_MIN_PERCENT, LOA_MAX_PERCENT = 0.0, 100.0
+MASS_MIN_KG, MASS_MAX_KG = 20.0, 150.0
+TELEMETRY_MAX_SAMPLES = 2000
+MAX_ARGS = 8
+
+
+class SchemaError(ValueError):
+    """A request that does not fit the schema. ``code`` is the wire error code."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+def _number(name: str, lo: float, hi: float, unit: str) -> Callable[[Any], float]:
+    def check(value: Any) -> float:
+        # bool is an int subclass: "loa true" must not mean 1 %.
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SchemaError("invalid_argument",
+                              f"{name} must be a number ({unit}), got {type(value).__name__}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise SchemaError("invalid_argument", f"{name} must be finite, got {v}")
+        if not lo <= v <= hi:
+            raise SchemaError("invalid_argument",
+                              f"{name} {v:g} {unit} is out of range: allowed {lo:g}..{hi:g} {unit}")
+        return v
+    return check
+
+
+def _mode(value: Any) -> str:
+    if not isinstance(value, str) or value not in MODES:
+        shown = value if isinstance(value, str) else type(value).__name__
+        raise SchemaError("invalid_argument",
+                          f"mode {shown!r} is unknown: allowed {', '.join(MODES)}")
+    return value
+
+
+def _count(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SchemaError("invalid_argument", f"max must be an integer, got {type(value).__name__}")
+    if not 1 <= value <= TELEMETRY_MAX_SAMPLES:
+        raise SchemaError("invalid_argument",
+                          f"max {value} is out of range: allowed 1..{TELEMETRY_MAX_SAMPLES}")
+    return value
+
+
+def _since(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise SchemaError("invalid_argument", "since_ns must be a non-negative integer (ns)")
+    return value
+
+
+@dataclass(frozen=True)
+class ArgSpec:
+    check: Callable[[Any], Any]
+    required: bool = True
+
+
+OPS: dict[str, dict[str, ArgSpec]] = {
+    "status": {},
+    "mode": {"mode": ArgSpec(_mode)},
+    "loa": {"percent": ArgSpec(_number("loa", LOA_MIN_PERCENT, LOA_MAX_PERCENT, "%"))},
+    "mass": {"kg": ArgSpec(_number("mass", MASS_MIN_KG, MASS_MAX_KG, "kg"))},
+    "arm": {},
+    "disarm": {},
+    "clear": {},
+    "faults": {},
+    "calibrate": {},
+    "telemetry": {"max": ArgSpec(_count, required=False),
+                  "since_ns": ArgSpec(_since, required=False)},
+}
+
+
+def validate_args(op: Any, args: Any) -> tuple[str, dict[str, Any]]:
+    """Check ``op`` and its ``args``; return them normalised (numbers as float) or raise."""
+    if not isinstance(op, str):
+        raise SchemaError("bad_request", f"op must be a string, got {type(op).__name__}")
+    spec = OPS.get(op)
+    if spec is None:
+        raise SchemaError("unknown_op", f"unknown op {op[:40]!r}: allowed {', '.join(OPS)}")
+    if args is None:
+        args = {}
+    if not isinstance(args, Mapping):
+        raise SchemaError("bad_request", f"args must be a map, got {type(args).__name__}")
+    if len(args) > MAX_ARGS:
+        raise SchemaError("invalid_argument", f"too many args for {op}")
+    out: dict[str, Any] = {}
+    for key in args:
+        if key not in spec:
+            allowed = ", ".join(spec) or "none"
+            raise SchemaError("invalid_argument",
+                              f"{op}: unexpected argument {str(key)[:40]!r} (allowed: {allowed})")
+    for key, arg in spec.items():
+        if key in args:
+            out[key] = arg.check(args[key])
+        elif arg.required:
+            raise SchemaError("invalid_argument", f"{op}: missing argument {key!r}")
+    return op, out
+
+
+def validate_request(request: Any) -> tuple[str, dict[str, Any]]:
+    """Validate a decoded request map ``{"op": str, "args": {...}, "id": optional}``."""
+    if not isinstance(request, Mapping):
+        raise SchemaError("bad_request",
+                          f"request must be a map with 'op', got {type(request).__name__}")
+    extra = set(request) - {"op", "args", "id"}
+    if extra:
+        raise SchemaError("bad_request",
+                          f"unexpected request keys {sorted(map(str, extra))[:5]}: allowed op, args, id")
+    if "op" not in request:
+        raise SchemaError("bad_request", "request has no 'op'")
+    return validate_args(request["op"], request.get("args"))

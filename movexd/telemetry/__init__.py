@@ -1,0 +1,1 @@
+"""Telemetry: every control tick recorded to rotating msgpack files, without stalling the tick."""
