@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv test lint clean
+.PHONY: venv test lint clean install
 
 venv: $(STAMP)
 
@@ -20,6 +20,10 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check movexd firmware_protocol tools tests
 	$(VENV)/bin/mypy
+
+# Install onto this system (or DESTDIR=/stage); see tools/install.sh.
+install:
+	DESTDIR="$(DESTDIR)" PREFIX="$(or $(PREFIX),/usr/local)" bash tools/install.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
