@@ -95,7 +95,8 @@ def main():
         t0 = time.perf_counter_ns()
         b"".join([packer.pack(r) for r in batch])
         chunk.append((time.perf_counter_ns() - t0) / 1e3)
-    print(f"writer: one 16-record chunk (default chunk_records) (the longest the writer holds the GIL): p50 "
+    print("writer: one 16-record chunk (default chunk_records; the longest the writer holds "
+          f"the GIL): p50 "
           f"{statistics.median(chunk):.0f} µs, p99 {pct(chunk, 0.99):.0f} µs")
     d = tempfile.mkdtemp()
     runs = {"no telemetry": [], "writer thread, every tick": []}
@@ -110,7 +111,8 @@ def main():
         print(f"500 Hz loop lateness, {name}: p50 {statistics.median(xs):.0f} µs, "
               f"p99 {pct(xs, 0.99):.0f} µs, p99.9 {pct(xs, 0.999):.0f} µs, "
               f"> 1 ms late: {sum(x > 1000 for x in xs)}/{len(xs)}")
-    print(f"writer (last run): {st['records_written']} records, {st['bytes_written'] / st['records_written']:.1f}"
+    per = st["bytes_written"] / st["records_written"]
+    print(f"writer (last run): {st['records_written']} records, {per:.1f}"
           f" B/record, dropped {st['dropped_total']}")
 
 

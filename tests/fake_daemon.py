@@ -121,6 +121,10 @@ def serve_in_thread(path: str, handler: Any, **kwargs: Any):
         started.set()
         loop.run_forever()
         loop.run_until_complete(server.close())
+        rest = asyncio.all_tasks(loop)
+        for t in rest:
+            t.cancel()
+        loop.run_until_complete(asyncio.gather(*rest, return_exceptions=True))
         loop.close()
 
     thread = threading.Thread(target=run, daemon=True)

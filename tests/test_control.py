@@ -10,14 +10,13 @@ import pwd
 import socket
 import stat
 import subprocess
-import sys
 import tempfile
 import time
 
 import msgpack
 import pytest
 
-from movexd.control import ControlClient, ControlError, ControlServer, SchemaError, validate_args
+from movexd.control import ControlClient, ControlError, SchemaError, validate_args
 from movexd.control.protocol import HEADER, encode
 from tests.fake_daemon import FakeDaemon, serve_in_thread
 

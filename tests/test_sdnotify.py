@@ -85,7 +85,8 @@ def test_missing_socket_counts_error_not_raise(tmp_path):
 def test_watchdog_interval():
     assert watchdog_interval_s({}) is None
     assert watchdog_interval_s({"WATCHDOG_USEC": "2000000"}) == 2.0
-    assert watchdog_interval_s({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}) == 2.0
+    mine = {"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}
+    assert watchdog_interval_s(mine) == 2.0
     assert watchdog_interval_s({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": "1"}) is None
     assert watchdog_interval_s({"WATCHDOG_USEC": "junk"}) is None
     assert watchdog_interval_s({"WATCHDOG_USEC": "0"}) is None

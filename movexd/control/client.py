@@ -84,7 +84,12 @@ class ControlClient:
         self.connect()
         assert self._sock is not None
         try:
-            self._sock.sendall(encode(message))
+            try:
+                self._sock.sendall(encode(message))
+            except (BrokenPipeError, ConnectionResetError):
+                # The daemon may have answered and closed before reading (e.g. a refused
+                # peer): its answer is still in our receive buffer, so read it.
+                pass
             (length,) = HEADER.unpack(self._recv(HEADER.size))
             if length > MAX_RESPONSE_BYTES:
                 raise ControlError("bad_response", f"response of {length} bytes is too large")

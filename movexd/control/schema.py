@@ -127,8 +127,8 @@ def validate_request(request: Any) -> tuple[str, dict[str, Any]]:
                           f"request must be a map with 'op', got {type(request).__name__}")
     extra = set(request) - {"op", "args", "id"}
     if extra:
-        raise SchemaError("bad_request",
-                          f"unexpected request keys {sorted(map(str, extra))[:5]}: allowed op, args, id")
+        shown = sorted(map(str, extra))[:5]
+        raise SchemaError("bad_request", f"unexpected request keys {shown}: allowed op, args, id")
     if "op" not in request:
         raise SchemaError("bad_request", "request has no 'op'")
     return validate_args(request["op"], request.get("args"))

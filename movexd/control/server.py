@@ -41,7 +41,8 @@ _UCRED = struct.Struct("3i")  # struct ucred {pid_t pid; uid_t uid; gid_t gid;}
 
 
 class Handler(Protocol):
-    def handle(self, op: str, args: dict[str, Any]) -> Mapping[str, Any] | Awaitable[Mapping[str, Any]]:
+    def handle(self, op: str, args: dict[str, Any]
+               ) -> Mapping[str, Any] | Awaitable[Mapping[str, Any]]:
         ...
 
 
@@ -172,10 +173,12 @@ class ControlServer:
     async def close(self) -> None:
         if self._server is not None:
             self._server.close()
-            tasks = list(self._conns)
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            for _ in range(3):  # connections accepted just now register on their first step
+                tasks = list(self._conns)
+                for task in tasks:
+                    task.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+                await asyncio.sleep(0)
             with contextlib.suppress(Exception):
                 await self._server.wait_closed()
             self._server = None
@@ -245,7 +248,7 @@ class ControlServer:
         self.stats["active"] += 1
         try:
             await self._session(reader, writer)
-        except (asyncio.IncompleteReadError, ConnectionError, asyncio.TimeoutError):
+        except (TimeoutError, asyncio.IncompleteReadError, ConnectionError):
             pass
         except asyncio.CancelledError:
             pass
@@ -253,11 +256,11 @@ class ControlServer:
             self._log.error("control_connection_error", error=repr(exc))
         finally:
             self.stats["active"] -= 1
-            if task is not None:
-                self._conns.discard(task)
             writer.close()
-            with contextlib.suppress(Exception):
+            with contextlib.suppress(Exception, asyncio.CancelledError):
                 await writer.wait_closed()
+            if task is not None:  # last, so close() also waits for connections closing now
+                self._conns.discard(task)
 
     async def _send(self, writer: asyncio.StreamWriter, resp: Mapping[str, Any] | bytes) -> None:
         if isinstance(resp, bytes):
@@ -324,7 +327,7 @@ class ControlServer:
                 result = await asyncio.wait_for(result, self.handler_timeout_s)
         except Refused as exc:
             return error_response(exc.code, exc.reason, req_id)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return error_response("timeout", f"{op} did not complete within "
                                              f"{self.handler_timeout_s:g} s", req_id)
         except Exception as exc:

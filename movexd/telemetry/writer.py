@@ -239,7 +239,7 @@ class TelemetryWriter:
                 os.ftruncate(self._fd, start)
                 os.lseek(self._fd, start, os.SEEK_SET)
             except OSError as exc2:  # cannot restore: start a fresh file next time
-                self.last_error += f"; truncate failed: {exc2!r}"
+                self.last_error = f"{self.last_error}; truncate failed: {exc2!r}"
                 self._abandon_file()
             return False
         self._file_bytes += done
