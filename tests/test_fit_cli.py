@@ -1,7 +1,7 @@
 import json
 
 import pytest
-from test_fit_data import write_csv
+from tests.test_fit_data import write_csv
 
 from movexd.controller import load_controller
 from movexd.tools.fit.cli import main

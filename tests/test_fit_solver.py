@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from test_fit_data import shared_data, write_csv
+from tests.test_fit_data import shared_data, write_csv
 
 from movexd.controller import basis
 from movexd.tools.fit import fitting, solver
