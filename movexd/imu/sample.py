@@ -1,0 +1,132 @@
+"""ImuSample: one decoded data packet, with what the controller needs pulled out and typed."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from .fields import (
+    FILTER_FLAG_NAN,
+    FILTER_SET,
+    FILTER_STATE_RUNNING_VALID,
+    SENSOR_SET,
+    DecodeCounters,
+    decode_data_fields,
+    filter_status_text,
+)
+from .mip import Packet
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """Attitude and rate from one packet of set 0x82 (filter) or 0x80 (sensor).
+
+    ``quaternion`` is (w, x, y, z), sensor frame to NED; ``euler_rpy`` is roll, pitch, yaw (rad,
+    3-2-1); ``angular_rate`` is rad/s in the sensor frame (filter: compensated rate; sensor set:
+    scaled gyro). Missing fields are None. ``*_valid`` are the device's valid flags (the sensor
+    set has none, so they are True when the field is present). ``recv_ns`` is the host's
+    time.monotonic_ns() when the packet's last byte was read; ``device_time_s`` the device
+    timestamp (filter or GPS time of week, or the shared reference time), if streamed.
+    """
+
+    descriptor_set: int
+    recv_ns: int
+    quaternion: Quat | None
+    euler_rpy: Vec3 | None
+    angular_rate: Vec3 | None
+    attitude_valid: bool
+    rate_valid: bool
+    filter_state: int | None
+    filter_flags: int | None
+    device_time_s: float | None
+    fields: Mapping[str, Any]
+
+    def invalid_reason(self) -> str | None:
+        """Why this sample must not be used for phi/dphi, or None if it is usable."""
+        if self.quaternion is not None:
+            att: tuple[float, ...] = self.quaternion
+            att_name = "quaternion"
+        elif self.euler_rpy is not None:
+            att, att_name = self.euler_rpy, "Euler angles"
+        else:
+            return "no attitude field (quaternion or Euler) in the IMU stream"
+        if not self.attitude_valid:
+            return f"IMU {att_name} valid flag is 0"
+        if not all(math.isfinite(v) for v in att):
+            return f"IMU {att_name} is not finite: {att}"
+        if self.quaternion is not None and not 0.5 < sum(v * v for v in att) < 1.5:
+            return f"IMU quaternion norm is {math.sqrt(sum(v * v for v in att)):.3g}, not 1"
+        if self.angular_rate is None:
+            return "no angular-rate field in the IMU stream"
+        if not self.rate_valid:
+            return "IMU angular-rate valid flag is 0"
+        if not all(math.isfinite(v) for v in self.angular_rate):
+            return f"IMU angular rate is not finite: {self.angular_rate}"
+        if self.filter_state is not None and (
+            self.filter_state != FILTER_STATE_RUNNING_VALID
+            or (self.filter_flags or 0) & FILTER_FLAG_NAN
+        ):
+            return filter_status_text(self.filter_state, self.filter_flags or 0)
+        return None
+
+    @property
+    def valid(self) -> bool:
+        return self.invalid_reason() is None
+
+    def age_ns(self, now_ns: int) -> int:
+        return now_ns - self.recv_ns
+
+
+def sample_from_packet(
+    packet: Packet, recv_ns: int, counters: DecodeCounters | None = None
+) -> ImuSample | None:
+    """ImuSample from a data packet (sets 0x80/0x82), or None for any other set."""
+    dset = packet.descriptor_set
+    if dset != FILTER_SET and dset != SENSOR_SET:
+        if counters is not None:
+            counters.unknown_sets += 1
+        return None
+    f, _unknown = decode_data_fields(packet, counters)
+    g = f.get
+    state = flags = None
+    if dset == FILTER_SET:
+        quat = g("filter_quaternion")
+        euler = g("filter_euler_rad")
+        rate = g("comp_angular_rate_rad_s")
+        att_ok = g("filter_quaternion_valid") if quat is not None else g("filter_euler_rad_valid")
+        rate_ok = g("comp_angular_rate_rad_s_valid")
+        status = g("filter_status")
+        if status is not None:
+            state, flags = status["state"], status["flags"]
+        ts = g("filter_timestamp")
+    else:
+        quat = g("comp_quaternion")
+        euler = g("comp_euler_rad")
+        rate = g("scaled_gyro_rad_s")
+        att_ok = 1 if (quat is not None or euler is not None) else 0
+        rate_ok = 1 if rate is not None else 0
+        ts = g("gps_timestamp")
+    if ts is not None:
+        device_time_s: float | None = ts["tow_s"]
+    elif "reference_time_ns" in f:
+        device_time_s = f["reference_time_ns"] * 1e-9
+    else:
+        device_time_s = None
+    return ImuSample(
+        descriptor_set=dset,
+        recv_ns=recv_ns,
+        quaternion=quat,
+        euler_rpy=euler,
+        angular_rate=rate,
+        attitude_valid=bool(att_ok),
+        rate_valid=bool(rate_ok),
+        filter_state=state,
+        filter_flags=flags,
+        device_time_s=device_time_s,
+        fields=f,
+    )
