@@ -114,6 +114,7 @@ class ParserCounters:
     packets: int = 0
     checksum_errors: int = 0
     malformed_packets: int = 0  # checksum passed but the fields do not tile the payload
+    truncated_packets: int = 0  # a header cut short by a complete packet after it
     bytes_skipped: int = 0  # every byte not part of a yielded packet
     bytes_in: int = 0
 
@@ -163,6 +164,14 @@ class StreamParser:
                 break
             end = pos + HEADER_LEN + buf[pos + 3]
             if n < end + CHECKSUM_LEN:
+                # Incomplete. If a complete valid packet already starts after this header, the
+                # header is a fragment (e.g. a corrupt length byte): drop it now rather than
+                # hold good packets back until up to 261 bytes have arrived.
+                if _valid_packet_follows(buf, pos + 1, n):
+                    c.truncated_packets += 1
+                    c.bytes_skipped += 1
+                    pos += 1
+                    continue
                 break
             head = buf[pos:end]
             if ((buf[end] << 8) | buf[end + 1]) != checksum(head):
@@ -183,3 +192,18 @@ class StreamParser:
         if pos:
             del buf[:pos]
         return out
+
+
+def _valid_packet_follows(buf: bytearray, start: int, n: int) -> bool:
+    """Whether a complete packet with a good checksum and field structure starts in buf[start:n]."""
+    q = buf.find(SYNC, start)
+    while 0 <= q <= n - HEADER_LEN - CHECKSUM_LEN:
+        end = q + HEADER_LEN + buf[q + 3]
+        if end + CHECKSUM_LEN <= n:
+            head = buf[q:end]
+            if ((buf[end] << 8) | buf[end + 1]) == checksum(head) and (
+                split_fields(memoryview(head)[HEADER_LEN:]) is not None
+            ):
+                return True
+        q = buf.find(SYNC, q + 1)
+    return False

@@ -85,13 +85,19 @@ class ImuSample:
 def sample_from_packet(
     packet: Packet, recv_ns: int, counters: DecodeCounters | None = None
 ) -> ImuSample | None:
-    """ImuSample from a data packet (sets 0x80/0x82), or None for any other set."""
+    """ImuSample from a data packet (sets 0x80/0x82); None for any other set, or if a known
+    field has the wrong length (counted in ``counters.malformed_fields``)."""
     dset = packet.descriptor_set
     if dset != FILTER_SET and dset != SENSOR_SET:
         if counters is not None:
             counters.unknown_sets += 1
         return None
-    f, _unknown = decode_data_fields(packet, counters)
+    dc = counters if counters is not None else DecodeCounters()
+    malformed_before = dc.malformed_fields
+    f, _unknown = decode_data_fields(packet, dc)
+    if dc.malformed_fields != malformed_before:
+        # A device never sends a known field at another length: treat the packet as corrupt.
+        return None
     g = f.get
     state = flags = None
     if dset == FILTER_SET:

@@ -243,7 +243,8 @@ class SimulatedImu:
         g = self.gait.sample(t_s)
         # Thigh frame in the world: heading about down, then flexion phi about the thigh's y.
         r_wt = euler_to_matrix(0.0, g.phi, self._heading)
-        r_ws = matmul(r_wt, self._r_st)
+        # v_world = R_wt v_thigh and v_thigh = R_ts v_sensor.
+        r_ws = matmul(r_wt, self.mounting.r_thigh_from_sensor)
         omega_s = matvec(self._r_st, (0.0, g.dphi, 0.0))
         return r_ws, omega_s
 

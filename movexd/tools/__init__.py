@@ -1,0 +1,1 @@
+"""Developer and user tools shipped as console scripts."""
