@@ -131,7 +131,6 @@ class SimulatedImu:
         self.clock = clock
         self.epoch_ns = clock() if epoch_ns is None else epoch_ns
         self.mounting = mounting or MountingCalibration()
-        self._r_st: Mat3 = transpose(self.mounting.r_thigh_from_sensor)
         self._heading = heading_rad
         self.base_rate = {SENSOR_SET: imu_base_rate_hz, FILTER_SET: filter_base_rate_hz}
         self.attitude_noise_rad = attitude_noise_rad
@@ -245,7 +244,7 @@ class SimulatedImu:
         r_wt = euler_to_matrix(0.0, g.phi, self._heading)
         # v_world = R_wt v_thigh and v_thigh = R_ts v_sensor.
         r_ws = matmul(r_wt, self.mounting.r_thigh_from_sensor)
-        omega_s = matvec(self._r_st, (0.0, g.dphi, 0.0))
+        omega_s = matvec(transpose(self.mounting.r_thigh_from_sensor), (0.0, g.dphi, 0.0))
         return r_ws, omega_s
 
     def _noisy(self, t_s: float) -> tuple[tuple[float, float, float, float], tuple[float, ...]]:
