@@ -106,39 +106,45 @@ for _set in (SENSOR_SET, FILTER_SET):
         SPECS[(_set, _d)] = FieldSpec(_set, _d, _n, _f, _k, _keys, scalar=(_k == "vec"))
 BY_NAME: dict[str, FieldSpec] = {s.name: s for s in SPECS.values() if s.descriptor < SHARED_FIRST}
 
-# One precompiled decoder per (set, descriptor): data bytes -> list of (name, value).
-_Decoder = Callable[[bytes], list[tuple[str, Any]]]
+# One precompiled decoder per (set, descriptor): writes its names into the output dict.
+_Decoder = Callable[[bytes, dict[str, Any]], None]
 
 
 def _make_decoder(spec: FieldSpec) -> tuple[int, _Decoder]:
-    st = struct.Struct(">" + spec.fmt)
+    unpack = struct.Struct(">" + spec.fmt).unpack
     name = spec.name
     if spec.kind == "vec_valid":
         vname = name + "_valid"
 
-        def dec(data: bytes) -> list[tuple[str, Any]]:
-            v = st.unpack(data)
-            return [(name, v[:-1]), (vname, v[-1])]
+        def dec(data: bytes, out: dict[str, Any]) -> None:
+            v = unpack(data)
+            out[name] = v[:-1]
+            out[vname] = v[-1]
     elif spec.kind == "rec":
         keys = spec.keys
 
-        def dec(data: bytes) -> list[tuple[str, Any]]:
-            return [(name, dict(zip(keys, st.unpack(data), strict=True)))]
+        def dec(data: bytes, out: dict[str, Any]) -> None:
+            out[name] = dict(zip(keys, unpack(data), strict=True))
     elif spec.scalar:
 
-        def dec(data: bytes) -> list[tuple[str, Any]]:
-            return [(name, st.unpack(data)[0])]
+        def dec(data: bytes, out: dict[str, Any]) -> None:
+            out[name] = unpack(data)[0]
     else:
 
-        def dec(data: bytes) -> list[tuple[str, Any]]:
-            return [(name, st.unpack(data))]
+        def dec(data: bytes, out: dict[str, Any]) -> None:
+            out[name] = unpack(data)
 
-    return st.size, dec
+    return struct.calcsize(">" + spec.fmt), dec
 
 
 _DECODERS: dict[tuple[int, int], tuple[int, _Decoder]] = {
     k: _make_decoder(s) for k, s in SPECS.items()
 }
+
+
+_DECODERS_BY_SET: dict[int, dict[int, tuple[int, _Decoder]]] = {}
+for (_s, _d), _entry in _DECODERS.items():
+    _DECODERS_BY_SET.setdefault(_s, {})[_d] = _entry
 
 
 @dataclass(slots=True)
@@ -158,8 +164,9 @@ def decode_data_fields(
     out: dict[str, Any] = {}
     unknown: list[tuple[int, bytes]] = []
     dset = packet.descriptor_set
+    decoders = _DECODERS_BY_SET.get(dset, {})
     for desc, data in packet.fields:
-        entry = _DECODERS.get((dset, desc))
+        entry = decoders.get(desc)
         if entry is None:
             unknown.append((desc, data))
             if counters is not None:
@@ -171,8 +178,7 @@ def decode_data_fields(
             if counters is not None:
                 counters.malformed_fields += 1
             continue
-        for k, v in dec(data):
-            out[k] = v
+        dec(data, out)
     return out, unknown
 
 
