@@ -64,7 +64,9 @@ def test_full_session_over_a_pty_to_another_process(sim_process):
         for s in steady
     ]
     assert max(dev_err) < 1e-4
-    assert statistics.median(host_err) < 5e-3
+    # |dphi| <= ~2.5 rad/s here; 0.02 rad allows ~8 ms of wire time plus delay on a busy host,
+    # and still catches a wrong epoch or sign (errors of 0.1-1 rad).
+    assert statistics.median(host_err) < 0.02
     # Fault commands on the simulator's stdin: the stream stops, the sample goes stale.
     proc.stdin.write("stop\n")
     proc.stdin.flush()
