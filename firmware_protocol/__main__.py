@@ -29,7 +29,28 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--no-crc8", action="store_true",
                    help="parser checks CRC-16 only (shows what the CAN crc8 check adds)")
 
+    v = sub.add_parser("vectors", help="print the golden vectors (JSON list)")
+    v.add_argument("--seed", type=int, default=2)
+
+    c = sub.add_parser("cgen", help="generate the C codec (header + source) for the firmware")
+    c.add_argument("--out", required=True, help="output directory (created if missing)")
+    c.add_argument("--with-test", action="store_true",
+                   help="also write movex_protocol_test.c, a golden-vector test main()")
+
     args = ap.parse_args(argv)
+    if args.cmd == "cgen":
+        from pathlib import Path
+
+        from .cgen import write
+
+        for path in write(Path(args.out), with_test=args.with_test):
+            print(path)
+        return 0
+    if args.cmd == "vectors":
+        from .vectors import golden_vectors
+
+        print(json.dumps(golden_vectors(args.seed), indent=1))
+        return 0
     if args.cmd == "fuzz":
         from .fuzz import run_fuzz
 
