@@ -115,7 +115,14 @@ class Stm32Model:
         boot_duration_ns: int = BOOT_DURATION_NS,
         rom_limits_rad: tuple[float, float] = ROM_LIMITS_RAD,
         seed: int = 0,
+        boot_config: dict[Param, int] | None = None,
     ) -> None:
+        self._boot_config = {p: lim[0] for p, lim in CONFIG_LIMITS.items()}
+        for p, v in (boot_config or {}).items():
+            _, lo, hi = CONFIG_LIMITS[Param(p)]
+            if not lo <= v <= hi:
+                raise ValueError(f"boot config {Param(p).name}={v} outside [{lo}, {hi}]")
+            self._boot_config[Param(p)] = v
         self.trajectory: TrajectorySource = trajectory if trajectory is not None else FourierGait()
         self.proto_version = proto_version
         self.schema_crc32 = schema_crc32 & 0xFFFFFFFF
@@ -301,7 +308,7 @@ class Stm32Model:
         self._boot_start_ns = now_ns
         self._boot_done_ns = now_ns + self._boot_duration_ns
         self._hello_ok = False
-        self._config = {p: lim[0] for p, lim in CONFIG_LIMITS.items()}
+        self._config = dict(self._boot_config)
         self._latched: set[Fault] = set()
         self._first_fault = Fault.NONE
         self._rx_errors = 0

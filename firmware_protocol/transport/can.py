@@ -1,0 +1,108 @@
+"""CAN backend over any python-can bus (virtual, slcan, socketcan, ...), configured the python-can
+way: ``CanTransport(interface="socketcan", channel="vcan0")`` or an already open ``bus=``.
+
+python-can traps handled here (see the design's timing notes):
+- ``virtual``: a receiver's queue that is bounded and full makes ``send()`` block forever when
+  the timeout is None; an unbounded queue grows without limit when nobody reads. We open our
+  virtual buses with a bounded queue and always send with a finite timeout (0 by default), so a
+  stalled peer costs a counted drop, never a hung control loop or unbounded memory.
+- ``slcan``: the driver sleeps 2 s after opening unless ``sleep_after_open=0`` (we default it).
+- ``msg.timestamp`` is wall clock: we stamp ``time.monotonic_ns()`` on receipt.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import can
+
+from .base import Received, TransportClosed, TransportError
+
+VIRTUAL_RX_QUEUE = 4096
+
+
+class CanTransport:
+    """Classic 8-byte, 11-bit-id frames on a python-can bus."""
+
+    def __init__(self, bus: can.BusABC | None = None, *, interface: str = "virtual",
+                 channel: str | None = "movex", bitrate: int | None = 1_000_000,
+                 send_timeout_s: float = 0.0, **bus_kwargs: Any) -> None:
+        if bus is None:
+            kwargs = dict(bus_kwargs)
+            if interface == "virtual":
+                kwargs.setdefault("rx_queue_size", VIRTUAL_RX_QUEUE)
+            if interface == "slcan":
+                kwargs.setdefault("sleep_after_open", 0)
+            if bitrate is not None and interface != "socketcan":  # socketcan: set by `ip link`
+                kwargs["bitrate"] = bitrate
+            try:
+                bus = can.Bus(interface=interface, channel=channel, **kwargs)
+            except (can.CanError, OSError, ValueError, ImportError) as e:
+                raise TransportError(f"cannot open CAN bus interface={interface!r} "
+                                     f"channel={channel!r}: {e}") from e
+            self.name = f"{interface}:{channel}"
+        else:
+            self.name = f"{type(bus).__name__}:{getattr(bus, 'channel_info', '?')}"
+        self.bus = bus
+        self._send_timeout = send_timeout_s
+        self._lock = threading.Lock()  # the client's tick and reader thread both send
+        self._closed = False
+        self._stats = {"frames_rx": 0, "frames_tx": 0, "tx_dropped": 0, "bad_frames": 0}
+
+    def send(self, can_id: int, data: bytes) -> None:
+        if self._closed:
+            raise TransportClosed(f"{self.name}: closed")
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        with self._lock:
+            try:
+                self.bus.send(msg, timeout=self._send_timeout)
+            except can.CanOperationError:
+                self._stats["tx_dropped"] += 1  # a full receiver queue / tx buffer
+                return
+            except (can.CanError, OSError, ValueError) as e:
+                raise TransportClosed(f"{self.name}: send failed: {e}") from e
+        self._stats["frames_tx"] += 1
+
+    def receive(self, timeout_s: float | None = None) -> Received | None:
+        if self._closed:
+            raise TransportClosed(f"{self.name}: closed")
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            try:
+                msg = self.bus.recv(timeout_s)
+            except (can.CanError, OSError, ValueError, TypeError) as e:
+                if self._closed:
+                    raise TransportClosed(f"{self.name}: closed") from e
+                raise TransportClosed(f"{self.name}: receive failed: {e}") from e
+            if msg is None:
+                return None
+            rx_ns = time.monotonic_ns()
+            if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd
+                    or msg.dlc != 8):
+                self._stats["bad_frames"] += 1
+            else:
+                self._stats["frames_rx"] += 1
+                return Received(msg.arbitration_id, bytes(msg.data), rx_ns)
+            if deadline is not None:
+                timeout_s = max(0.0, deadline - time.monotonic())
+
+    def fileno(self) -> int | None:
+        try:
+            fd = self.bus.fileno()
+        except (NotImplementedError, AttributeError, OSError):
+            return None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return dict(self._stats)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self.bus.shutdown()
+            except (can.CanError, OSError):
+                pass
