@@ -37,7 +37,44 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--with-test", action="store_true",
                    help="also write movex_protocol_test.c, a golden-vector test main()")
 
+    b = sub.add_parser("bench", help="codec µs per message, encode and decode")
+    b.add_argument("--number", type=_positive_int, default=2000, help="calls per timed loop")
+    b.add_argument("--repeat", type=_positive_int, default=15, help="timed loops (median taken)")
+    b.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    u = sub.add_parser("uart2candump", help="raw UART capture -> candump log lines on stdout")
+    u.add_argument("file", help="raw capture file ('-' for stdin)")
+    u.add_argument("--channel", default="uart0")
+    u.add_argument("--period-s", type=float, default=0.002,
+                   help="timestamp step per frame; raw captures carry no time (default 0.002)")
+    u.add_argument("--keep-bad-crc8", action="store_true",
+                   help="keep frames whose CRC-16 is good but CAN crc8 is wrong")
+
     args = ap.parse_args(argv)
+    if args.cmd == "uart2candump":
+        from .uart2candump import uart_to_candump
+
+        try:
+            raw = sys.stdin.buffer.read() if args.file == "-" else open(args.file, "rb").read()
+        except OSError as e:
+            print(f"uart2candump: cannot read {args.file!r}: {e.strerror}", file=sys.stderr)
+            return 2
+        try:
+            lines, stats = uart_to_candump(raw, channel=args.channel, period_s=args.period_s,
+                                           verify_can_crc8=not args.keep_bad_crc8)
+        except ValueError as e:
+            print(f"uart2candump: {e}", file=sys.stderr)
+            return 2
+        for line in lines:
+            print(line)
+        print("uart2candump: " + json.dumps(stats), file=sys.stderr)
+        return 0
+    if args.cmd == "bench":
+        from .bench import format_rows, run_bench
+
+        rows = run_bench(args.number, args.repeat)
+        print(json.dumps(rows, indent=1) if args.json else format_rows(rows))
+        return 0
     if args.cmd == "cgen":
         from pathlib import Path
 
