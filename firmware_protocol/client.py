@@ -160,7 +160,7 @@ class Stm32Client:
         self.schema_crc32 = schema_crc32 & 0xFFFFFFFF
         self._retry_ns = int(retry_interval_s * 1e9)
         self._max_attempts = max_attempts
-        self._on_js = on_joint_states
+        self.on_joint_states = on_joint_states  # called in the receiving thread; keep it light
         self._clock = clock_ns
         # published state (immutable objects, replaced whole)
         self.joint_states: JointStates | None = None
@@ -293,8 +293,8 @@ class Stm32Client:
                 pair = (JointStates(js, other, echo, rx_ns, self._sent_ns[echo]) if i == 0
                         else JointStates(other, js, echo, rx_ns, self._sent_ns[echo]))
                 self.joint_states = pair
-                if self._on_js is not None:
-                    self._on_js(pair)
+                if self.on_joint_states is not None:
+                    self.on_joint_states(pair)
             return
         try:
             self._on_message(*codec.decode(can_id, data), rx_ns)
