@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
+from typing import Any
 
 from .crc import CRC8_TABLE, CRC8_XOROUT, can_crc8_seed
 from .schema import (
@@ -257,9 +258,86 @@ def _to_raw(msg: str, sig: SignalSpec, value: object, strict: bool) -> int:
     return raw
 
 
+def _check_frame(lay_name: str, seed: int, data: bytes | bytearray | memoryview) -> None:
+    if len(data) != 8:
+        raise DecodeError(f"{lay_name}: data length {len(data)}, expected 8")
+    c = seed
+    for i in range(7):
+        c = _T[c ^ data[i]]
+    c ^= CRC8_XOROUT
+    if c != data[7]:
+        raise DecodeError(f"{lay_name}: bad crc8 0x{data[7]:02X}, expected 0x{c:02X}")
+
+
+def _crc_expr(seed: str, buf: str) -> str:
+    """Unrolled CRC-8 over buf[0..6] starting from the raw register seed (generated code)."""
+    expr = seed
+    for i in range(7):
+        expr = f"T[{expr} ^ {buf}[{i}]]"
+    return f"({expr} ^ 0xFF)"
+
+
+def _gen_fast(lay: Layout) -> tuple[Callable[[Mapping[str, object]], bytes | None],
+                                     Callable[[bytes | bytearray | memoryview],
+                                              dict[str, float | int]]]:
+    """Specialised encoder/decoder for one message, compiled from its layout.
+
+    The encoder returns None whenever anything is unusual (missing/extra keys, a label, a non
+    int/float value, out of range); encode() then takes the general path, which raises the
+    precise error. The decoder raises DecodeError itself.
+    """
+    ns: dict[str, Any] = {"T": _T, "B1": _B1, "PACK": lay.struct.pack,
+                          "UNPACK": lay.struct.unpack_from, "SEED": lay.crc_seed,
+                          "struct": struct, "check": _check_frame, "NAME": lay.name}
+    enc = ["def enc(signals):", f"    if len(signals) != {len(lay.signals)}:",
+           "        return None", "    try:"]
+    enc += [f"        v{i} = signals[{s.name!r}]" for i, s in enumerate(lay.signals)]
+    enc += ["    except KeyError:", "        return None"]
+    dec_fields = []
+    for i, s in enumerate(lay.signals):
+        ns[f"MIN{i}"], ns[f"MAX{i}"] = s.minimum, s.maximum
+        ns[f"SC{i}"], ns[f"OFF{i}"] = s.scale, s.offset
+        if s.is_integer:
+            enc.append(f"    if v{i}.__class__ is not int or not MIN{i} <= v{i} <= MAX{i}:")
+            enc.append("        return None")
+            enc.append(f"    r{i} = v{i}")
+            dec_fields.append(f"{s.name!r}: r[{i}]")
+        else:
+            enc.append(f"    c{i} = v{i}.__class__")
+            enc.append(f"    if (c{i} is not float and c{i} is not int) "
+                       f"or not MIN{i} <= v{i} <= MAX{i}:")
+            enc.append("        return None")
+            enc.append(f"    r{i} = round((v{i} - OFF{i}) / SC{i})")
+            dec_fields.append(f"{s.name!r}: r[{i}] * SC{i} + OFF{i}")
+    raws = ", ".join(f"r{i}" for i in range(len(lay.signals)))
+    enc += ["    try:", f"        body = PACK({raws})", "    except struct.error:",
+            "        return None", f"    return body + B1[{_crc_expr('SEED', 'body')}]"]
+    dec = ["def dec(data):",
+           f"    if len(data) != 8 or {_crc_expr('SEED', 'data')} != data[7]:",
+           "        check(NAME, SEED, data)",
+           "    r = UNPACK(data)",
+           "    return {" + ", ".join(dec_fields) + "}"]
+    exec("\n".join(enc) + "\n\n" + "\n".join(dec), ns)  # noqa: S102 - our own generated code
+    return ns["enc"], ns["dec"]
+
+
+_FAST = {name: _gen_fast(lay) for name, lay in LAYOUTS.items()}
+_FAST_BY_ID = {lay.frame_id: (lay.name, _FAST[lay.name][1]) for lay in LAYOUTS.values()}
+
+
 def encode(name: str, signals: Mapping[str, float | int | str], *,
            strict: bool = True) -> tuple[int, bytes]:
     """Physical signal values -> (can_id, 8 data bytes) with crc8 computed."""
+    fast = _FAST.get(name)
+    if fast is not None and strict:
+        data = fast[0](signals)
+        if data is not None:
+            return LAYOUTS[name].frame_id, data
+    return _encode_general(name, signals, strict)
+
+
+def _encode_general(name: str, signals: Mapping[str, float | int | str],
+                    strict: bool) -> tuple[int, bytes]:
     lay = LAYOUTS.get(_ALIASES.get(name, name))
     if lay is None:
         raise EncodeError(f"unknown message {name!r}; known: {', '.join(LAYOUTS)}")
@@ -282,28 +360,12 @@ def encode(name: str, signals: Mapping[str, float | int | str], *,
     return lay.frame_id, body + _B1[c ^ CRC8_XOROUT]
 
 
-def _check_frame(lay_name: str, seed: int, data: bytes | bytearray | memoryview) -> None:
-    if len(data) != 8:
-        raise DecodeError(f"{lay_name}: data length {len(data)}, expected 8")
-    c = seed
-    for i in range(7):
-        c = _T[c ^ data[i]]
-    c ^= CRC8_XOROUT
-    if c != data[7]:
-        raise DecodeError(f"{lay_name}: bad crc8 0x{data[7]:02X}, expected 0x{c:02X}")
-
-
 def decode(can_id: int, data: bytes | bytearray | memoryview) -> tuple[str, dict[str, float | int]]:
     """(can_id, 8 bytes) -> (message name, physical signal values without crc8)."""
-    lay = _BY_ID.get(can_id)
-    if lay is None:
+    entry = _FAST_BY_ID.get(can_id)
+    if entry is None:
         raise DecodeError(f"unknown CAN id 0x{can_id:03X}")
-    _check_frame(lay.name, lay.crc_seed, data)
-    raws = lay.struct.unpack_from(data)
-    out: dict[str, float | int] = {}
-    for s, r in zip(lay.signals, raws, strict=True):
-        out[s.name] = r if s.is_integer else r * s.scale + s.offset
-    return lay.name, out
+    return entry[0], entry[1](data)
 
 
 def label(message: str, signal: str, value: int) -> str:
@@ -346,6 +408,7 @@ if ([_numeric(s) for s in _JS_L.signals] != [_numeric(s) for s in _JS_R.signals]
         or _numeric(_TQ.spec.signal("tau_l")) != _numeric(_TQ.spec.signal("tau_r"))
         or any(s.offset != 0 for s in (_JS_POS, _JS_VEL, _JS_TAU, _TQ.spec.signal("tau_l")))):
     raise SchemaError("hot paths expect L/R symmetric layouts with zero offsets")
+_JS_POS_SCALE, _JS_VEL_SCALE, _JS_TAU_SCALE = _JS_POS.scale, _JS_VEL.scale, _JS_TAU.scale
 _JS_SEED = {"L": _JS_L.crc_seed, "R": _JS_R.crc_seed}
 _JS_ID = {"L": _JS_L.frame_id, "R": _JS_R.frame_id}
 _JS_SEED_BY_ID = {_JS_L.frame_id: _JS_L.crc_seed, _JS_R.frame_id: _JS_R.crc_seed}
@@ -370,15 +433,17 @@ def encode_torque_cmd(tau_l_nm: float, tau_r_nm: float, mode: int, counter: int)
     except struct.error as e:
         raise EncodeError(f"TORQUE_CMD.counter: value {counter!r} not an integer in [0, 255] "
                           f"({e})") from None
-    c = _TQ_SEED
-    for b in body:
-        c = _T[c ^ b]
-    return body + _B1[c ^ 0xFF]
+    t = _T
+    return body + _B1[t[t[t[t[t[t[t[_TQ_SEED ^ body[0]] ^ body[1]] ^ body[2]] ^ body[3]]
+                                   ^ body[4]] ^ body[5]] ^ body[6]] ^ 0xFF]
 
 
 def decode_torque_cmd(data: bytes | bytearray | memoryview) -> tuple[float, float, int, int]:
     """TORQUE_CMD bytes -> (tau_l_nm, tau_r_nm, mode, counter). Raises DecodeError."""
-    _check_frame("TORQUE_CMD", _TQ_SEED, data)
+    t = _T
+    if len(data) != 8 or (t[t[t[t[t[t[t[_TQ_SEED ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]]
+                                ^ data[4]] ^ data[5]] ^ data[6]] ^ 0xFF) != data[7]:
+        _check_frame("TORQUE_CMD", _TQ_SEED, data)
     tl, tr, mode, _flags, counter, _crc = _TQ_UNPACK(data)
     return tl * _TQ_SCALE, tr * _TQ_SCALE, mode, counter
 
@@ -399,10 +464,10 @@ def encode_joint_state(joint: str, position_rad: float, velocity_rad_s: float, t
     except struct.error as e:
         raise EncodeError(f"{name}.echo_counter: value {echo_counter!r} not an integer in "
                           f"[0, 255] ({e})") from None
-    c = seed
-    for b in body:
-        c = _T[c ^ b]
-    return _JS_ID[joint], body + _B1[c ^ 0xFF]
+    t = _T
+    return _JS_ID[joint], body + _B1[t[t[t[t[t[t[t[seed ^ body[0]] ^ body[1]] ^ body[2]]
+                                                  ^ body[3]] ^ body[4]] ^ body[5]] ^ body[6]]
+                                     ^ 0xFF]
 
 
 def decode_joint_state(can_id: int,
@@ -411,9 +476,12 @@ def decode_joint_state(can_id: int,
     seed = _JS_SEED_BY_ID.get(can_id)
     if seed is None:
         raise DecodeError(f"CAN id 0x{can_id:03X} is not JOINT_STATE_L/R")
-    _check_frame(_BY_ID[can_id].name, seed, data)
-    p, v, t, echo, _crc = _JS_UNPACK(data)
-    return p * _JS_POS.scale, v * _JS_VEL.scale, t * _JS_TAU.scale, echo
+    t = _T
+    if len(data) != 8 or (t[t[t[t[t[t[t[seed ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]]
+                                ^ data[4]] ^ data[5]] ^ data[6]] ^ 0xFF) != data[7]:
+        _check_frame(_BY_ID[can_id].name, seed, data)
+    p, v, tau, echo, _crc = _JS_UNPACK(data)
+    return p * _JS_POS_SCALE, v * _JS_VEL_SCALE, tau * _JS_TAU_SCALE, echo
 
 
 # --- small helpers -----------------------------------------------------------------------------

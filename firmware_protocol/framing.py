@@ -19,7 +19,9 @@ Frame (7 + LEN bytes, at most 15)::
 
 from __future__ import annotations
 
-from .crc import CRC8_TABLE, CRC16_TABLE
+from binascii import crc_hqx
+
+from .crc import CRC8_TABLE
 
 SYNC = 0x7E
 HEADER_LEN = 5  # sync, len, seq, id lo, id hi
@@ -32,14 +34,8 @@ class FramingError(ValueError):
     """A frame cannot be built from the given seq / id / data."""
 
 
-def _crc16(buf: bytes | bytearray, start: int, end: int) -> int:
-    t = CRC16_TABLE
-    c = 0xFFFF
-    for i in range(start, end):
-        c = ((c << 8) & 0xFF00) ^ t[(c >> 8) ^ buf[i]]
-    return c
-
-
+# binascii.crc_hqx(data, 0xFFFF) is CRC-16/CCITT-FALSE computed in C; tests check it against
+# the table-driven crc.crc16 that the firmware's generated code mirrors.
 def encode_frame(seq: int, can_id: int, data: bytes | bytearray) -> bytes:
     """One UART frame carrying (can_id, data). Raises FramingError on bad arguments."""
     if not 0 <= seq <= 0xFF:
@@ -51,7 +47,7 @@ def encode_frame(seq: int, can_id: int, data: bytes | bytearray) -> bytes:
         raise FramingError(f"data length {n}, allowed 0..{MAX_DATA}")
     frame = bytearray((SYNC, n, seq, can_id & 0xFF, can_id >> 8))
     frame += data
-    c = _crc16(frame, 1, len(frame))
+    c = crc_hqx(frame[1:], 0xFFFF)
     frame.append(c >> 8)
     frame.append(c & 0xFF)
     return bytes(frame)
@@ -115,7 +111,6 @@ class FrameParser:
         out: list[tuple[int, int, bytes]] = []
         p = 0
         n_buf = len(buf)
-        t16 = CRC16_TABLE
         t8 = CRC8_TABLE
         while True:
             i = buf.find(SYNC, p)
@@ -142,10 +137,7 @@ class FrameParser:
                 self.bytes_dropped += 1
                 p += 1
                 continue
-            c = 0xFFFF
-            for k in range(p + 1, end - 2):
-                c = ((c << 8) & 0xFF00) ^ t16[(c >> 8) ^ buf[k]]
-            if c != (buf[end - 2] << 8 | buf[end - 1]):
+            if crc_hqx(buf[p + 1:end - 2], 0xFFFF) != (buf[end - 2] << 8 | buf[end - 1]):
                 self.crc_errors += 1
                 self.bytes_dropped += 1
                 p += 1

@@ -46,3 +46,12 @@ def test_can_crc8_covers_id_little_endian_then_body():
     for can_id in (0x011, 0x021, 0x031, 0x7FF):
         assert crc.can_crc8(can_id, body) == crc.crc8(can_id.to_bytes(2, "little") + body)
     assert crc.can_crc8(0x031, body) != crc.can_crc8(0x032, body)
+
+
+def test_stdlib_crc_hqx_used_by_the_framing_is_crc16_ccitt_false():
+    import binascii
+
+    rng = random.Random(11)
+    for n in range(100):
+        data = rng.randbytes(n)
+        assert binascii.crc_hqx(data, 0xFFFF) == crc.crc16(data)
