@@ -2,8 +2,11 @@
 
 Every message is 8 bytes; bytes 0..6 are packed with a precompiled ``struct.Struct`` built from
 the DBC's signal layout, byte 7 is the CRC-8/SAE-J1850 end-to-end check over the id (u16 LE) and
-bytes 0..6. Physical <-> raw follows the DBC: raw = round((phys - offset) / scale) (round half to
-even, as cantools does), phys = raw * scale + offset; signals with scale 1 / offset 0 stay ints.
+bytes 0..6. At import a specialised encoder and decoder is generated per message from its layout
+(unrolled CRC, constants inlined); anything unusual falls back to a general path that raises
+the precise error. Physical <-> raw follows the DBC: raw = round((phys - offset) / scale)
+(round half to even, as cantools does), phys = raw * scale + offset; signals with scale 1 and
+offset 0 stay ints.
 
 Deviations from PROTOCOL-CONTRACT.md (P2 please note):
 - Message 0x071 is named ``VERSION_INFO`` in the DBC and in ``decode()`` output, because
@@ -288,7 +291,8 @@ def _gen_fast(lay: Layout) -> tuple[Callable[[Mapping[str, object]], bytes | Non
     """
     ns: dict[str, Any] = {"T": _T, "B1": _B1, "PACK": lay.struct.pack,
                           "UNPACK": lay.struct.unpack_from, "SEED": lay.crc_seed,
-                          "struct": struct, "check": _check_frame, "NAME": lay.name}
+                          "struct": struct, "check": _check_frame, "NAME": lay.name,
+                          "INTS": frozenset((int, LimitFlag, *_ENUM_TABLES.values()))}
     enc = ["def enc(signals):", f"    if len(signals) != {len(lay.signals)}:",
            "        return None", "    try:"]
     enc += [f"        v{i} = signals[{s.name!r}]" for i, s in enumerate(lay.signals)]
@@ -298,7 +302,7 @@ def _gen_fast(lay: Layout) -> tuple[Callable[[Mapping[str, object]], bytes | Non
         ns[f"MIN{i}"], ns[f"MAX{i}"] = s.minimum, s.maximum
         ns[f"SC{i}"], ns[f"OFF{i}"] = s.scale, s.offset
         if s.is_integer:
-            enc.append(f"    if v{i}.__class__ is not int or not MIN{i} <= v{i} <= MAX{i}:")
+            enc.append(f"    if v{i}.__class__ not in INTS or not MIN{i} <= v{i} <= MAX{i}:")
             enc.append("        return None")
             enc.append(f"    r{i} = v{i}")
             dec_fields.append(f"{s.name!r}: r[{i}]")
