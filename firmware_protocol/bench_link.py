@@ -3,9 +3,10 @@
     python -m firmware_protocol.bench_link [--n 3000] [--rate 500] [--links virtual,uart,slcan]
 
 Links: python-can ``virtual`` (sim thread in this process), UART over a pty with
-``movex-sim stm32`` in another process, and python-can's ``slcan`` driver against the sim's
-slcan adapter on a pty (another process). For the pty link the client is measured both with its
-reader thread and driven by ``poll()`` from a select loop (what ``loop.add_reader`` does).
+``movex-sim stm32`` in another process, and python-can's ``slcan`` driver (as shipped, and with
+chunked reads) against the sim's slcan adapter on a pty (another process). For the pty link the
+client is measured both with its reader thread and driven by ``poll()`` from a select loop (what
+``loop.add_reader`` does).
 Prints p50/p99/p99.9/max in microseconds, plus the cost of ``send_torque()`` in the caller.
 Figures on a shared VM are noisy: compare p50/p99, rerun on the Pi.
 """
@@ -107,10 +108,11 @@ def bench_uart(n: int, rate: float, threaded: bool) -> dict[str, object]:
         proc.wait(5)
 
 
-def bench_slcan(n: int, rate: float) -> dict[str, object]:
+def bench_slcan(n: int, rate: float, chunked: bool = False) -> dict[str, object]:
     proc, path = _spawn("--slcan", "pty")
     try:
-        client = Stm32Client(CanTransport(interface="slcan", channel=path))
+        client = Stm32Client(CanTransport(interface="slcan", channel=path,
+                                          slcan_chunked=chunked))
         try:
             return _run(client, n, rate, threaded=True)
         finally:
@@ -125,21 +127,23 @@ def main(argv: list[str] | None = None) -> int:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=3000, help="commands per link (default 3000)")
     ap.add_argument("--rate", type=float, default=500.0, help="command rate in Hz (default 500)")
-    ap.add_argument("--links", default="virtual,uart,uart-poll,slcan",
-                    help="comma list of virtual, uart, uart-poll, slcan")
+    ap.add_argument("--links", default="virtual,uart,uart-poll,slcan,slcan-chunked",
+                    help="comma list of virtual, uart, uart-poll, slcan, slcan-chunked")
     ap.add_argument("--json", action="store_true", help="print the results as JSON too")
     args = ap.parse_args(argv)
     runs = {"virtual": lambda: bench_virtual(args.n, args.rate),
             "uart": lambda: bench_uart(args.n, args.rate, threaded=True),
             "uart-poll": lambda: bench_uart(args.n, args.rate, threaded=False),
-            "slcan": lambda: bench_slcan(args.n, args.rate)}
+            "slcan": lambda: bench_slcan(args.n, args.rate),
+            "slcan-chunked": lambda: bench_slcan(args.n, args.rate, chunked=True)}
     results = {}
     print(f"round trip TORQUE_CMD -> JOINT_STATE L+R, {args.n} commands at {args.rate:g} Hz "
           f"(us)")
     print(f"{'link':28s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>9s} {'answered':>9s} "
           f"{'send p50/p99':>13s}")
     labels = {"virtual": "virtual (thread, 1 proc)", "uart": "uart pty (reader thread)",
-              "uart-poll": "uart pty (poll/select)", "slcan": "slcan pty (python-can)"}
+              "uart-poll": "uart pty (poll/select)", "slcan": "slcan pty (python-can)",
+              "slcan-chunked": "slcan pty (chunked reads)"}
     for name in args.links.split(","):
         if name not in runs:
             print(f"unknown link {name!r}; choose from {', '.join(runs)}", file=sys.stderr)

@@ -139,11 +139,13 @@ def test_uart_pty_separate_process_end_to_end():
         stop_sim(proc)
 
 
-def test_slcan_pty_separate_process_end_to_end():
+@pytest.mark.parametrize("chunked", [False, True], ids=["python-can-slcan", "chunked-reads"])
+def test_slcan_pty_separate_process_end_to_end(chunked):
     proc, path = spawn_sim("--slcan", "pty")
     try:
         echoes: list[int] = []
-        transport = CanTransport(interface="slcan", channel=path, bitrate=1_000_000)
+        transport = CanTransport(interface="slcan", channel=path, bitrate=1_000_000,
+                                 slcan_chunked=chunked)
         with Stm32Client(transport,
                          on_joint_states=lambda js: echoes.append(js.echo_counter)) as client:
             check_session(client, echoes)

@@ -438,3 +438,12 @@ def test_clock_must_not_go_backwards():
     m.tick(5000)
     with pytest.raises(ValueError, match="backwards"):
         m.tick(4000)
+
+
+def test_shared_gait_origin():
+    """Two simulators given one trajectory origin report one gait (e.g. STM32 and IMU)."""
+    traj = ScriptedTrajectory(lambda t: GaitSample(0.1 * t, 0.0, 0.0, 0.1, 0.0, 0.0))
+    a = Stm32Model(now_ns=0, trajectory=traj, trajectory_t0_ns=0)
+    b = Stm32Model(now_ns=3_000 * MS, trajectory=traj, trajectory_t0_ns=0)
+    assert a.true_angles_rad(5_000 * MS) == b.true_angles_rad(5_000 * MS)
+    assert a.true_angles_rad(5_000 * MS)[0] == pytest.approx(0.5, abs=ENCODER_RESOLUTION_RAD)

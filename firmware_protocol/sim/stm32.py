@@ -116,6 +116,7 @@ class Stm32Model:
         rom_limits_rad: tuple[float, float] = ROM_LIMITS_RAD,
         seed: int = 0,
         boot_config: dict[Param, int] | None = None,
+        trajectory_t0_ns: int | None = None,
     ) -> None:
         self._boot_config = {p: lim[0] for p, lim in CONFIG_LIMITS.items()}
         for p, v in (boot_config or {}).items():
@@ -128,7 +129,9 @@ class Stm32Model:
         self.schema_crc32 = schema_crc32 & 0xFFFFFFFF
         self.rom_limits_rad = rom_limits_rad
         self._boot_duration_ns = boot_duration_ns
-        self._t0_ns = now_ns  # trajectory time origin: the wearer keeps walking across reboots
+        # Trajectory time origin (monotonic ns; default now). Give the IMU simulator the same
+        # origin and both report one gait. The wearer keeps walking across MCU reboots.
+        self.trajectory_t0_ns = now_ns if trajectory_t0_ns is None else trajectory_t0_ns
         self._rng = random.Random(seed)
         self._now_ns = now_ns
         self._outbox: list[Frame] = []
@@ -559,7 +562,7 @@ class Stm32Model:
         jf = self._jf[joint]
         if jf.frozen_at_ns is not None and t_ns > jf.frozen_at_ns:
             t_ns = jf.frozen_at_ns
-        s = self.trajectory.sample((t_ns - self._t0_ns) * 1e-9)
+        s = self.trajectory.sample((t_ns - self.trajectory_t0_ns) * 1e-9)
         angle = s.theta_l if joint == "L" else s.theta_r
         if not math.isfinite(angle):
             angle = 0.0

@@ -231,6 +231,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="initial command timeout (5..50 ms; default the DBC's 20 ms)")
     p.add_argument("--stride-s", type=float, default=1.0, help="gait stride period (default 1 s)")
     p.add_argument("--still", action="store_true", help="stand still instead of walking")
+    p.add_argument("--gait-t0-ns", type=int, default=None,
+                   help="gait time origin as time.monotonic_ns() (share it with the IMU "
+                        "simulator so both report one gait; default: now)")
     p.add_argument("--reset-cause", default="POWER_ON",
                    choices=[c.name for c in ResetCause], help="reset cause reported at start")
     p.add_argument("--inject", action="append", default=[], metavar="KIND[=ARG]@SECONDS",
@@ -310,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         boot_config[Param.CMD_TIMEOUT_MS] = args.cmd_timeout_ms
     try:
         model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=traj,
-                           reset_cause=ResetCause[args.reset_cause], boot_config=boot_config)
+                           reset_cause=ResetCause[args.reset_cause], boot_config=boot_config,
+                           trajectory_t0_ns=args.gait_t0_ns)
     except ValueError as e:
         print(f"movex-sim stm32: --cmd-timeout-ms: {e}", file=sys.stderr)
         transport.close()

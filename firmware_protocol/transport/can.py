@@ -7,6 +7,8 @@ python-can traps handled here (see the design's timing notes):
   virtual buses with a bounded queue and always send with a finite timeout (0 by default), so a
   stalled peer costs a counted drop, never a hung control loop or unbounded memory.
 - ``slcan``: the driver sleeps 2 s after opening unless ``sleep_after_open=0`` (we default it).
+  It also reads one byte per system call, too slow for 500 Hz here; ``slcan_chunked=True``
+  swaps in a subclass that only reads in chunks (see slcan_chunked.py).
 - ``msg.timestamp`` is wall clock: we stamp ``time.monotonic_ns()`` on receipt.
 """
 
@@ -28,7 +30,8 @@ class CanTransport:
 
     def __init__(self, bus: can.BusABC | None = None, *, interface: str = "virtual",
                  channel: str | None = "movex", bitrate: int | None = 1_000_000,
-                 send_timeout_s: float = 0.0, **bus_kwargs: Any) -> None:
+                 send_timeout_s: float = 0.0, slcan_chunked: bool = False,
+                 **bus_kwargs: Any) -> None:
         if bus is None:
             kwargs = dict(bus_kwargs)
             if interface == "virtual":
@@ -38,7 +41,12 @@ class CanTransport:
             if bitrate is not None and interface != "socketcan":  # socketcan: set by `ip link`
                 kwargs["bitrate"] = bitrate
             try:
-                bus = can.Bus(interface=interface, channel=channel, **kwargs)
+                if interface == "slcan" and slcan_chunked:
+                    from .slcan_chunked import ChunkedSlcanBus
+
+                    bus = ChunkedSlcanBus(channel=channel or "", **kwargs)
+                else:
+                    bus = can.Bus(interface=interface, channel=channel, **kwargs)
             except (can.CanError, OSError, ValueError, ImportError) as e:
                 raise TransportError(f"cannot open CAN bus interface={interface!r} "
                                      f"channel={channel!r}: {e}") from e
