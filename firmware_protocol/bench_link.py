@@ -28,6 +28,7 @@ from .transport.can import CanTransport
 from .transport.uart import UartTransport
 
 REPO = Path(__file__).resolve().parents[1]
+SIM_EXTRA: list[str] = []  # extra movex-sim arguments (e.g. --rt-priority 50)
 
 
 def _pct(xs: list[int], q: float) -> float:
@@ -40,7 +41,7 @@ def _pct(xs: list[int], q: float) -> float:
 def _spawn(*args: str) -> tuple[subprocess.Popen[str], str]:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.Popen([sys.executable, "-m", "movexd.simcli", "stm32", *args,
-                          "--cmd-timeout-ms", "50"], stdout=subprocess.PIPE, text=True, env=env)
+                          "--cmd-timeout-ms", "50", *SIM_EXTRA], stdout=subprocess.PIPE, text=True, env=env)
     assert p.stdout is not None
     return p, p.stdout.readline().strip()
 
@@ -130,7 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--links", default="virtual,uart,uart-poll,slcan,slcan-chunked",
                     help="comma list of virtual, uart, uart-poll, slcan, slcan-chunked")
     ap.add_argument("--json", action="store_true", help="print the results as JSON too")
+    ap.add_argument("--sim-rt-priority", type=int, default=0,
+                    help="run the simulator process under SCHED_FIFO N (if permitted)")
     args = ap.parse_args(argv)
+    if args.sim_rt_priority:
+        SIM_EXTRA[:] = ["--rt-priority", str(args.sim_rt_priority)]
     runs = {"virtual": lambda: bench_virtual(args.n, args.rate),
             "uart": lambda: bench_uart(args.n, args.rate, threaded=True),
             "uart-poll": lambda: bench_uart(args.n, args.rate, threaded=False),

@@ -182,6 +182,8 @@ class Stm32Client:
         # hot path state
         self._counter = 0xFF
         self._sent_ns = [0] * 256
+        self._sent_index = [0] * 256  # commands_sent when each counter value was last used
+        self._answered_index = 0  # commands_sent index of the last command answered
         self._last_echo: int | None = None
         self._half: list[JointState | None] = [None, None]
         self._ver: tuple[tuple[int, int], tuple[int, int, int], int, ResetCause, int] | None = None
@@ -256,6 +258,7 @@ class Stm32Client:
         self._counter = c
         self._sent_ns[c] = self._clock()
         self._commands_sent += 1
+        self._sent_index[c] = self._commands_sent
         self.transport.send(MSG.TORQUE_CMD, data)
         return c
 
@@ -289,6 +292,7 @@ class Stm32Client:
                     if gap > 1:
                         self._missed += gap - 1
                 self._last_echo = echo
+                self._answered_index = self._sent_index[echo]
                 self._js_rx += 1
                 pair = (JointStates(js, other, echo, rx_ns, self._sent_ns[echo]) if i == 0
                         else JointStates(other, js, echo, rx_ns, self._sent_ns[echo]))
@@ -346,7 +350,7 @@ class Stm32Client:
     def _on_reboot(self) -> None:
         self._reboots += 1
         self.handshake_ok = False  # the firmware forgot our HELLO; a new handshake is needed
-        self._last_echo = None
+        self._last_echo = None  # its counter history is gone too
 
     def _on_reply(self, r: Reply) -> None:
         with self._req_lock:
@@ -495,13 +499,13 @@ class Stm32Client:
     @property
     def health(self) -> LinkHealth:
         ts = self.transport.stats
-        last = self._last_echo
-        awaiting = (self._counter - last) & 0xFF if last is not None else self._commands_sent
+        # counted in commands, not counter values, so it cannot wrap at 256 on a dead link
+        awaiting = self._commands_sent - self._answered_index
         return LinkHealth(
             frames_rx=self._frames_rx, decode_errors=self._decode_errors,
             transport_bad_frames=int(ts.get("bad_frames", 0)),
             commands_sent=self._commands_sent, joint_states_rx=self._js_rx,
-            missed_joint_states=self._missed, awaiting_states=min(awaiting, self._commands_sent),
+            missed_joint_states=self._missed, awaiting_states=awaiting,
             tx_dropped=int(ts.get("tx_dropped", 0)), reboots_detected=self._reboots,
             last_rx_ns=self._last_rx_ns)
 

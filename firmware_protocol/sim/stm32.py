@@ -133,6 +133,7 @@ class Stm32Model:
         # origin and both report one gait. The wearer keeps walking across MCU reboots.
         self.trajectory_t0_ns = now_ns if trajectory_t0_ns is None else trajectory_t0_ns
         self._rng = random.Random(seed)
+        self._sample_cache: dict[int, tuple[float, float]] = {}
         self._now_ns = now_ns
         self._outbox: list[Frame] = []
         self._delayed: list[tuple[int, int, Frame]] = []
@@ -558,12 +559,23 @@ class Stm32Model:
             "counter": self._next_counter(MSG.FAULT_EVENT)})
 
     # ------------------------------------------------------------------ internals: frames out
+    def _sample(self, t_ns: int) -> tuple[float, float]:
+        """Trajectory hip angles at t_ns; the last few times are cached (a command needs the
+        angles now and one velocity window ago, for both joints and the ROM check)."""
+        hit = self._sample_cache.get(t_ns)
+        if hit is None:
+            s = self.trajectory.sample((t_ns - self.trajectory_t0_ns) * 1e-9)
+            hit = (s.theta_l, s.theta_r)
+            if len(self._sample_cache) >= 4:
+                self._sample_cache.clear()
+            self._sample_cache[t_ns] = hit
+        return hit
+
     def _counts(self, joint: str, t_ns: int) -> int:
         jf = self._jf[joint]
         if jf.frozen_at_ns is not None and t_ns > jf.frozen_at_ns:
             t_ns = jf.frozen_at_ns
-        s = self.trajectory.sample((t_ns - self.trajectory_t0_ns) * 1e-9)
-        angle = s.theta_l if joint == "L" else s.theta_r
+        angle = self._sample(t_ns)[0 if joint == "L" else 1]
         if not math.isfinite(angle):
             angle = 0.0
         counts = round(angle * COUNTS_PER_RAD)

@@ -238,6 +238,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    choices=[c.name for c in ResetCause], help="reset cause reported at start")
     p.add_argument("--inject", action="append", default=[], metavar="KIND[=ARG]@SECONDS",
                    help="schedule a fault (see below)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run under SCHED_FIFO priority N when permitted (a real MCU is never "
+                        "descheduled; on a busy host this keeps the simulated one on time)")
     p.add_argument("--duration", type=float, default=None,
                    help="exit after this many seconds (default: run until SIGTERM)")
     return p
@@ -319,6 +322,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"movex-sim stm32: --cmd-timeout-ms: {e}", file=sys.stderr)
         transport.close()
         return 2
+    if args.rt_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        except (PermissionError, OSError, ValueError) as e:
+            print(f"movex-sim stm32: SCHED_FIFO {args.rt_priority} not available ({e}); "
+                  "running with normal priority", file=sys.stderr)
     runner = Stm32SimRunner(transport, model, injections=injections)
 
     def _on_signal(signum: int, frame: Any) -> None:
