@@ -7,7 +7,8 @@ Links: python-can ``virtual`` (sim thread in this process), UART over a pty with
 chunked reads) against the sim's slcan adapter on a pty (another process). For the pty link the
 client is measured both with its reader thread and driven by ``poll()`` from a select loop (what
 ``loop.add_reader`` does).
-Prints p50/p99/p99.9/max in microseconds, plus the cost of ``send_torque()`` in the caller.
+Prints p50/p99/p99.9/max in microseconds, the cost of ``send_torque()`` in the caller, and the
+CPU of this (host) process per wall second (for ``virtual`` it includes the simulator thread).
 Figures on a shared VM are noisy: compare p50/p99, rerun on the Pi.
 """
 
@@ -41,7 +42,8 @@ def _pct(xs: list[int], q: float) -> float:
 def _spawn(*args: str) -> tuple[subprocess.Popen[str], str]:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.Popen([sys.executable, "-m", "movexd.simcli", "stm32", *args,
-                          "--cmd-timeout-ms", "50", *SIM_EXTRA], stdout=subprocess.PIPE, text=True, env=env)
+                          "--cmd-timeout-ms", "50", *SIM_EXTRA],
+                         stdout=subprocess.PIPE, text=True, env=env)
     assert p.stdout is not None
     return p, p.stdout.readline().strip()
 
@@ -56,6 +58,7 @@ def _run(client: Stm32Client, n: int, rate_hz: float, threaded: bool) -> dict[st
     client.arm()
     period = int(1e9 / rate_hz)
     send_cost: list[int] = []
+    cpu0 = time.process_time()
     t0 = time.monotonic_ns()
     for i in range(n):
         a = time.monotonic_ns()
@@ -67,6 +70,7 @@ def _run(client: Stm32Client, n: int, rate_hz: float, threaded: bool) -> dict[st
                 time.sleep(min(rem, 1_000_000) * 1e-9)
             else:
                 client.poll(rem * 1e-9)
+    cpu_pct = 100.0 * (time.process_time() - cpu0) / ((time.monotonic_ns() - t0) * 1e-9)
     end = time.monotonic() + 0.5
     while client.health.awaiting_states and time.monotonic() < end:
         if threaded:
@@ -80,6 +84,7 @@ def _run(client: Stm32Client, n: int, rate_hz: float, threaded: bool) -> dict[st
             "rtt_us": {"p50": _pct(lat, 0.5), "p99": _pct(lat, 0.99), "p999": _pct(lat, 0.999),
                        "max": _pct(lat, 1.0)},
             "send_us": {"p50": _pct(send_cost, 0.5), "p99": _pct(send_cost, 0.99)},
+            "host_process_cpu_percent": round(cpu_pct, 1),
             "state_at_end": st.state.name if st else None}
 
 
@@ -145,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"round trip TORQUE_CMD -> JOINT_STATE L+R, {args.n} commands at {args.rate:g} Hz "
           f"(us)")
     print(f"{'link':28s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>9s} {'answered':>9s} "
-          f"{'send p50/p99':>13s}")
+          f"{'send p50/p99':>13s} {'cpu%':>5s}")
     labels = {"virtual": "virtual (thread, 1 proc)", "uart": "uart pty (reader thread)",
               "uart-poll": "uart pty (poll/select)", "slcan": "slcan pty (python-can)",
               "slcan-chunked": "slcan pty (chunked reads)"}
@@ -159,8 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         snd = r["send_us"]
         assert isinstance(rtt, dict) and isinstance(snd, dict)
         print(f"{labels[name]:28s} {rtt['p50']:8.0f} {rtt['p99']:8.0f} {rtt['p999']:8.0f} "
-              f"{rtt['max']:9.0f} {r['answered']!s:>9s} {snd['p50']:6.1f}/{snd['p99']:<6.1f}",
-              flush=True)
+              f"{rtt['max']:9.0f} {r['answered']!s:>9s} {snd['p50']:6.1f}/{snd['p99']:<6.1f} "
+              f"{r['host_process_cpu_percent']:5.1f}", flush=True)
     if args.json:
         print(json.dumps(results, indent=1))
     return 0

@@ -182,3 +182,23 @@ def test_cli_injection_reaches_the_client_over_a_pty():
     finally:
         proc.terminate()
         assert proc.wait(5) == 0
+
+
+def test_cli_serves_an_existing_serial_port():
+    """--uart PORT --baud N: the simulator opens a device with pyserial (a pty stands in)."""
+    master, slave, path = open_pty_pair()
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "movexd.simcli", "stm32", "--uart", path,
+                             "--baud", "2000000"], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == path
+        with Stm32Client(UartTransport(master, name="test-master")) as client:
+            ident = client.handshake()
+            assert ident.schema_crc32 == codec.SCHEMA_CRC32
+            client.arm()
+            client.disarm()
+    finally:
+        proc.terminate()
+        assert proc.wait(5) == 0
+        os.close(slave)
