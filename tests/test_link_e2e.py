@@ -207,7 +207,7 @@ def test_timeout_fault_clear_and_reboot_seen_by_client(virtual_pair):
         client.arm()
     client.clear()
     assert runner.model.state == State.IDLE
-    time.sleep(0.3)  # the MCU has been up a while: a reboot puts its clock far behind ours
+    time.sleep(0.4)  # the MCU has been up a while: a reboot puts its clock far behind ours
     runner.call(lambda m, now: m.inject_reboot(now, ResetCause.IWDG))
     end = time.monotonic() + 1.5
     while client.health.reboots_detected == 0 and time.monotonic() < end:
