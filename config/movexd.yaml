@@ -1,0 +1,75 @@
+# movexd configuration for the real Movex hip exoskeleton (Raspberry Pi 3B+ + STM32F405 + 3DM-CX5-25).
+# Installed as /etc/movexd/movexd.yaml. Validate after every edit:  movexd check-config PATH
+# Every key is optional; the value shown is the default unless marked otherwise. Unknown keys
+# are errors (a typo must not silently fall back to a default). Units: SI (rad, rad/s, N·m, s)
+# unless the key names another unit (_ms, _hz, _percent, _mb, _kg).
+
+link:
+  kind: can                  # can | uart: how the Pi talks to the STM32 motor board
+  can:
+    interface: socketcan     # python-can interface: socketcan (real), virtual (in-process), slcan
+    channel: can0            # set up at 1 Mbit/s by systemd-networkd
+    bitrate: 1000000         # 125000 | 250000 | 500000 | 1000000
+  uart:
+    port: /dev/ttyAMA0       # the PL011 UART (not the mini UART: its baud follows the core clock)
+    baud: 1000000            # 9600 .. 4000000
+  command_timeout_ms: 20     # 5..50: the MCU zeroes torque and latches if commands stop this long
+
+imu:
+  enabled: true              # false: no IMU; mode phi is then refused, wop still works
+  port: /dev/movex-imu       # named by the shipped udev rule
+  baud: 921600               # 9600 | 19200 | 115200 | 230400 | 460800 | 921600 (sensor default 115200)
+  rate_hz: 500               # 50..500 (the filter's base rate is 500 Hz)
+  mounting:
+    sagittal_axis: y         # x|y|z|-x|-y|-z: sensor axis along the right thigh's mediolateral
+                             # axis, signed so a positive rate about it is flexion
+    pitch_offset_rad: 0.0    # -pi..pi, added to the sensor pitch to give phi (movexctl calibrate)
+  stale_ms: 10.0             # 1..100: an IMU sample older than this is a fault in mode phi
+
+loop:
+  rate_hz: 500               # 100..1000 control rate (1 kHz wants PREEMPT_RT and an isolated core)
+  overrun_fault_count: 5     # 1..1000 consecutive overrun ticks (a deadline missed) are a fault
+  cpu: null                  # null: no pinning; or the CPU number to pin the daemon to (e.g. 3)
+  sched_fifo_priority: 80    # null: SCHED_OTHER; or 1..99. Used only when permitted; status says
+  mlockall: true             # lock memory so the tick never page-faults (needs LimitMEMLOCK)
+
+estimation:
+  theta_velocity_cutoff_hz: 25.0   # 1..rate/4: low-pass cut-off on the encoder finite difference
+
+limits:                      # applied in one place (movexd/safety.py), after the controller
+  torque_limit_nm: 10.0      # 0..12.8: per-joint |tau| (vector saturation); 12.8 N·m is the
+                             # actuator's continuous rating and can never be exceeded
+  slew_nm_per_s: 200.0       # 1..5000: largest rate of change of the commanded torque
+  loa_max_percent: 60        # 0..100: the largest LOA anyone may set (movexctl loa is refused above)
+  theta_min_rad: -0.70       # hip range of motion (extension negative); outside it is a fault
+  theta_max_rad: 2.10
+  phi_min_rad: -1.00         # global right-thigh angle range; outside it is a fault (mode phi)
+  phi_max_rad: 2.20
+  max_velocity_rad_s: 12.0   # 0.5..50: faster (an encoder jump) is a fault
+  stale_joint_ms: 10.0       # 1..100, at least two periods: older joint state is a fault
+
+ramps:                       # the wearer never feels a step
+  loa_rate_percent_per_s: 20 # 1..100: LOA follows its set point at this rate (0 -> 60 % in 3 s)
+  mode_crossfade_s: 1.0      # 0.05..10: a mode change cross-fades the controller outputs this long
+  stop_fade_s: 0.25          # 0.01..0.3: disarm / SIGTERM fade to zero torque
+
+subject:
+  body_mass_kg: 75.0         # 20..150 (tau = LOA x body mass x u)
+  loa_percent: 0             # 0..loa_max_percent: initial LOA set point
+  mode: off                  # must be off: the daemon always starts disarmed
+
+controllers:                 # relative paths are relative to this file's directory
+  wop: controllers/wop.yaml
+  phi: controllers/phi.yaml
+
+control:
+  socket: /run/movexd/control.sock   # movexctl talks here (mode 0660)
+  group: movex                       # members of this group (and root) may control the daemon
+
+telemetry:
+  dir: /var/lib/movexd/telemetry     # one msgpack record per tick
+  rotate_mb: 64              # 1..4096: start a new file past this size
+  buffer_records: 4096       # 64..1000000 between the loop and the writer; overflow is counted
+
+log:
+  level: info                # debug | info | warning | error

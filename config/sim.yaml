@@ -1,0 +1,56 @@
+# movexd configuration for the simulators (`movexd --sim --config config/sim.yaml`), usable from a
+# source checkout without root. Same keys as config/movexd.yaml (see the comments there).
+# Relative paths are relative to this file's directory (config/).
+
+link:
+  kind: can
+  can:
+    interface: virtual       # python-can's in-process bus; the simulated STM32 listens on it
+    channel: movex-sim
+    bitrate: 1000000
+  command_timeout_ms: 20
+
+imu:
+  enabled: true
+  port: sim                  # the simulated IMU is in-process; the port is not opened
+  baud: 921600
+  rate_hz: 500
+  stale_ms: 10.0
+
+loop:
+  rate_hz: 500
+  overrun_fault_count: 5
+  cpu: null
+  sched_fifo_priority: 80    # granted only when permitted (root / CAP_SYS_NICE); works without
+  mlockall: false            # unprivileged users usually have a small RLIMIT_MEMLOCK
+
+limits:
+  torque_limit_nm: 10.0
+  slew_nm_per_s: 200.0
+  loa_max_percent: 60
+
+ramps:
+  loa_rate_percent_per_s: 20
+  mode_crossfade_s: 1.0
+  stop_fade_s: 0.25
+
+subject:
+  body_mass_kg: 75.0
+  loa_percent: 35            # the paper's LOA for the PHI controller
+  mode: off
+
+controllers:
+  wop: controllers/wop.yaml
+  phi: controllers/phi.yaml
+
+control:
+  socket: ../.run/control.sock       # beside the checkout, not /run
+  group: movex
+
+telemetry:
+  dir: ../.run/telemetry
+  rotate_mb: 64
+  buffer_records: 4096
+
+log:
+  level: info
