@@ -34,7 +34,8 @@ loop:
   mlockall: true             # lock memory so the tick never page-faults (needs LimitMEMLOCK)
 
 estimation:
-  theta_velocity_cutoff_hz: 25.0   # 1..rate/4: low-pass cut-off on the encoder finite difference
+  theta_velocity_cutoff_hz: 40.0   # 1..rate/4: low-pass cut-off on the encoder finite difference
+                                   # (lower: less noise, more lag; see movexd/estimation.py)
 
 limits:                      # applied in one place (movexd/safety.py), after the controller
   torque_limit_nm: 10.0      # 0..12.8: per-joint |tau| (vector saturation); 12.8 N·m is the

@@ -114,7 +114,7 @@ class LoopConfig:
 
 @dataclass(frozen=True, slots=True)
 class EstimationConfig:
-    theta_velocity_cutoff_hz: float = 25.0  # low-pass on the encoder finite difference
+    theta_velocity_cutoff_hz: float = 40.0  # low-pass on the encoder finite difference
 
 
 @dataclass(frozen=True, slots=True)
@@ -370,7 +370,8 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
 
     d = r.section(data, "estimation", "", ("theta_velocity_cutoff_hz",))
     estimation = EstimationConfig(
-        theta_velocity_cutoff_hz=r.number(d, "theta_velocity_cutoff_hz", "estimation.", 25.0,
+        theta_velocity_cutoff_hz=r.number(d, "theta_velocity_cutoff_hz", "estimation.",
+                                          min(40.0, loop.rate_hz / 4.0),
                                           1.0, loop.rate_hz / 4.0, unit="Hz (at most rate/4)"),
     )
 
