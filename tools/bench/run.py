@@ -1,0 +1,185 @@
+"""Run the timing references, each in its own process, one after another; print a table and
+write bench/results.json as {"machine": {...}, "runs": [...], "ratios": {...}}.
+
+    python tools/bench/run.py [--seconds S] [--only tick-500,osl-500,...] [--out PATH]
+    python tools/bench/run.py --setup-osl     # create .venv/osl with opensourceleg (PyPI)
+
+opensourceleg pins numpy < 2, so it lives in its own venv (.venv/osl by default, or
+$MOVEX_BENCH_OSL_PYTHON); if it is missing, the osl run records the error and the rest go on.
+Other parts of `make bench` (the full daemon pipeline, "movexd-500"/"movexd-1000") can append
+their runs to the same file with :func:`merge_runs`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+REFS = HERE / "refs.py"
+OSL_VENV = REPO / ".venv" / "osl"
+
+DEFAULT_RUNS = ("tick-500", "tick-1000", "tick-thread-500", "tick-thread-1000", "asyncio-500",
+                "osl-500", "cyclictest-500", "cyclictest-1000")
+
+
+def split_name(run: str) -> tuple[str, float]:
+    ref, _, rate = run.rpartition("-")
+    if not ref or not rate.replace(".", "", 1).isdigit():
+        raise ValueError(f"run name {run!r}: expected REFERENCE-RATE, e.g. tick-500")
+    return ref, float(rate)
+
+
+def osl_python() -> str:
+    env = os.environ.get("MOVEX_BENCH_OSL_PYTHON")
+    if env:
+        return env
+    cand = OSL_VENV / "bin" / "python"
+    return str(cand) if cand.exists() else sys.executable
+
+
+def setup_osl() -> int:
+    if not (OSL_VENV / "bin" / "python").exists():
+        subprocess.run([sys.executable, "-m", "venv", str(OSL_VENV)], check=True)
+    r = subprocess.run([str(OSL_VENV / "bin" / "python"), "-m", "pip", "install", "--quiet",
+                        "opensourceleg"])
+    return r.returncode
+
+
+def machine_info() -> dict:
+    info: dict = {
+        "hostname": platform.node(),
+        "kernel": platform.release(),
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+        info["preempt"] = Path("/sys/kernel/debug/sched/preempt").read_text().strip() \
+            if Path("/sys/kernel/debug/sched/preempt").exists() else None
+        info["loadavg_before"] = Path("/proc/loadavg").read_text().split()[:3]
+    except OSError:
+        pass
+    info["cyclictest"] = shutil.which("cyclictest")
+    return info
+
+
+def run_one(run: str, seconds: float) -> dict:
+    ref, rate = split_name(run)
+    exe = osl_python() if ref == "osl" else sys.executable
+    cmd = [exe, str(REFS), ref, "--rate", f"{rate:g}", "--seconds", f"{seconds:g}"]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 60)
+    except subprocess.TimeoutExpired:
+        return {"name": run, "rate_hz": rate, "seconds": seconds, "error": "timed out"}
+    if p.returncode != 0:
+        tail = (p.stderr.strip().splitlines() or ["?"])[-1]
+        hint = " (python tools/bench/run.py --setup-osl)" if ref == "osl" else ""
+        return {"name": run, "rate_hz": rate, "seconds": seconds, "error": tail + hint}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def ratios(runs: list[dict]) -> dict:
+    """Ours against the references at the same rate (None where a figure is missing)."""
+    by = {r["name"]: r for r in runs if "error" not in r}
+    out: dict = {}
+
+    def get(name: str, metric: str, key: str = "p99"):
+        r = by.get(name)
+        return None if r is None or r.get(metric) is None else r[metric].get(key)
+
+    for ours in [n for n in by if n.startswith("tick") or n.startswith("movexd")]:
+        rate = split_name(ours)[1]
+        lat, cyc = get(ours, "lateness_us"), get(f"cyclictest-{rate:g}", "lateness_us")
+        pe, osl = get(ours, "period_error_us"), get(f"osl-{rate:g}", "period_error_us")
+        out[ours] = {
+            "lateness_p99_over_cyclictest": round(lat / cyc, 2) if lat and cyc else None,
+            "osl_period_error_p99_over_ours": round(osl / pe, 1) if pe and osl else None,
+        }
+    return out
+
+
+def _fmt(d: dict | None, key: str) -> str:
+    if not d or d.get(key) is None:
+        return "-"
+    v = d[key]
+    return f"{v:.0f}" if v >= 100 else f"{v:.1f}"
+
+
+def table(runs: list[dict]) -> str:
+    head = (f"{'run':<18}{'Hz':>8}{'late>1.5T':>10}  {'period err p50/p99/p999/max':<28}"
+            f"{'lateness p50/p99/p999/max':<28}{'CPU%':>6}{'RSS MB':>8}")
+    lines = [head, "-" * len(head)]
+    for r in runs:
+        if "error" in r:
+            lines.append(f"{r['name']:<18}  error: {r['error']}")
+            continue
+        pe = "/".join(_fmt(r.get("period_error_us"), k) for k in ("p50", "p99", "p999", "max"))
+        la = "/".join(_fmt(r.get("lateness_us"), k) for k in ("p50", "p99", "p999", "max"))
+        lp = "-" if r.get("late_periods") is None else str(r["late_periods"])
+        lines.append(f"{r['name']:<18}{r['achieved_hz']:>8.1f}{lp:>10}  {pe:<28}{la:<28}"
+                     f"{r['cpu_percent']:>6.1f}{r['rss_mb']:>8.1f}")
+    return "\n".join(lines)
+
+
+def merge_runs(path: Path, runs: list[dict], machine: dict | None = None) -> dict:
+    """Add or replace runs (by name) in a results file, recomputing the ratios."""
+    doc = {"machine": machine or {}, "runs": []}
+    if path.exists():
+        doc = json.loads(path.read_text())
+    names = {r["name"] for r in runs}
+    doc["runs"] = [r for r in doc.get("runs", []) if r["name"] not in names] + runs
+    if machine:
+        doc["machine"] = machine
+    doc["ratios"] = ratios(doc["runs"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return doc
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="per run (default 20)")
+    ap.add_argument("--only", default=",".join(DEFAULT_RUNS),
+                    help="comma-separated runs, REFERENCE-RATE with REFERENCE one of tick, "
+                         "tick-thread, asyncio, osl, cyclictest (default: %(default)s)")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results.json")
+    ap.add_argument("--setup-osl", action="store_true",
+                    help="create .venv/osl and install opensourceleg into it, then exit")
+    a = ap.parse_args(argv)
+    if a.setup_osl:
+        return setup_osl()
+    names = [n.strip() for n in a.only.split(",") if n.strip()]
+    try:
+        for n in names:
+            split_name(n)
+    except ValueError as e:
+        ap.error(str(e))
+    machine = machine_info()
+    runs = []
+    for n in names:
+        print(f"running {n} for {a.seconds:g} s ...", file=sys.stderr, flush=True)
+        runs.append(run_one(n, a.seconds))
+    doc = merge_runs(a.out, runs, machine)
+    print(table(doc["runs"]))
+    for name, rt in doc["ratios"].items():
+        print(f"{name}: lateness p99 / cyclictest p99 = {rt['lateness_p99_over_cyclictest']}; "
+              f"osl period error p99 / ours = {rt['osl_period_error_p99_over_ours']}")
+    print(f"wrote {a.out}")
+    return 0 if all("error" not in r for r in runs) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
