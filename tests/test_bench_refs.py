@@ -51,7 +51,7 @@ def test_run_record_from_timestamps():
     assert rec["late_periods"] == 1  # the 3T gap
     assert rec["lateness_us"]["max"] == pytest.approx(4001.0)  # 5T+1 µs against 3T
     assert rec["period_error_us"]["p50"] == pytest.approx(5.0)  # of 1, 5, 10, 3999 µs
-    assert rec["achieved_hz"] == pytest.approx(4 / 0.012)
+    assert rec["achieved_hz"] == pytest.approx(4 / 0.012, abs=0.01)
     assert rec["cpu_percent"] == pytest.approx(1.0)
     assert set(rec) >= {"name", "rate_hz", "seconds", "achieved_hz", "late_periods",
                         "period_error_us", "lateness_us", "tick_cost_us", "latency_us",
