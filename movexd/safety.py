@@ -182,9 +182,19 @@ class SafetyLayer:
 
     def __init__(self, limits: LimitsConfig, ramps: RampsConfig, body_mass_kg: float, *,
                  imu_available: bool = True, loa: float = 0.0, history: int = 64) -> None:
+        lim = limits.torque_limit_nm
+        if not (_isfinite(lim) and 0.0 <= lim):
+            raise ValueError(f"torque_limit_nm must be a finite number ≥ 0, got {lim!r}")
+        if not (_isfinite(body_mass_kg) and 20.0 <= body_mass_kg <= 150.0):
+            raise ValueError(f"body_mass_kg must be 20..150 kg, got {body_mass_kg!r}")
+        for name in ("mode_crossfade_s", "stop_fade_s", "loa_rate_per_s"):
+            v = getattr(ramps, name)
+            if not (_isfinite(v) and v > 0.0):
+                raise ValueError(f"ramps.{name} must be a positive number, got {v!r}")
         self.limits = limits
         self.ramps = ramps
-        self.torque_limit_nm = min(limits.torque_limit_nm, ACTUATOR_TORQUE_RATING_NM)
+        # the actuator's rating bounds the limit whatever the caller passed
+        self.torque_limit_nm = min(lim, ACTUATOR_TORQUE_RATING_NM)
         self.imu_available = imu_available
         self.body_mass_kg = body_mass_kg
         self.loa_target = 0.0

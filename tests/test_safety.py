@@ -382,3 +382,19 @@ def test_imu_staleness_and_range():
     assert check_imu(0.2, 1.0, 11_000_000, 10.0, LIMITS)[0] is FaultKind.STALE_IMU
     assert check_imu(0.2, 1.0, None, 10.0, LIMITS)[0] is FaultKind.STALE_IMU
     assert check_imu(3.0, 1.0, 0, 10.0, LIMITS)[0] is FaultKind.ROM
+
+
+def test_limit_above_rating_is_capped_at_rating():
+    layer = SafetyLayer(LimitsConfig(torque_limit_nm=100.0), RAMPS, 150.0, loa=0.6)
+    layer.loa = 0.6
+    layer.arm()
+    layer.request_mode(Mode.WOP)
+    out = _run(layer, 1.5, (5.0, 5.0, 0, 0))
+    assert max(abs(x) for pair in out for x in pair) == pytest.approx(12.8)
+
+
+def test_bad_construction_rejected():
+    with pytest.raises(ValueError, match="torque_limit_nm"):
+        SafetyLayer(LimitsConfig(torque_limit_nm=math.nan), RAMPS, 75.0)
+    with pytest.raises(ValueError, match="body_mass_kg"):
+        SafetyLayer(LIMITS, RAMPS, 5.0)
