@@ -108,6 +108,16 @@ def test_mirror_symmetry(mode):
     assert np.allclose(ml, ur, atol=1e-12) and np.allclose(mr, ul, atol=1e-12)
 
 
+def test_other_rate_leak_term_power_and_work():
+    """l_db: power 2*alpha*dtheta_l*dtheta_r, so with alpha < 0 it injects energy in walking."""
+    rng = np.random.default_rng(6)
+    x = random_states(rng, 500)
+    ul, ur = basis.evaluate_many({"l_db": -0.5}, *x)
+    assert np.allclose(ul * x[2] + ur * x[3], -1.0 * x[2] * x[3], atol=1e-12)
+    gait = FourierGait(stride_s=1.1, amplitude_scale=1.3)  # hips in antiphase
+    assert _cycle_work({"l_db": -0.5}, gait) > 1e-3
+
+
 def test_damping_term_only_absorbs_power():
     rng = np.random.default_rng(5)
     x = random_states(rng, 500)
@@ -120,7 +130,14 @@ def test_library_metadata():
         assert t.cls in basis.CLASSES
         assert ("wop" in t.modes) == (not t.needs_imu)
     wop = {t.name for t in basis.mode_terms("wop")}
-    assert len(wop) == 13 and len(basis.mode_terms("phi")) == 21
+    assert len(wop) == 14 and len(basis.mode_terms("phi")) == 22
+    # the base set is the design notes' basis: strict WOP has no leak term
+    assert {t.cls for t in basis.fit_terms("wop", "base")} == {"cons", "gyro", "diss"}
+    assert len(basis.fit_terms("wop", "base")) == 13 and len(basis.fit_terms("phi", "base")) == 21
+    assert {t.name for t in basis.fit_terms("wop", "extended")} == wop
+    assert all(basis.get(n).cls == "leak" for n in basis.EXTENDED_ONLY)
+    with pytest.raises(ValueError, match="allowed: base, extended"):
+        basis.fit_terms("wop", "loose")
     assert all(not basis.get(n).inputs & {"phi", "dphi"} for n in wop)
     with pytest.raises(KeyError, match="allowed"):
         basis.get("c_nope")

@@ -66,3 +66,17 @@ def test_metrics():
     assert fitting.vaf(a, a + 0.3) == pytest.approx(100.0)  # VAF ignores an offset
     assert fitting.sim(a, a + 0.3) < 99.0  # SIM does not
     assert fitting.vaf(a, np.zeros_like(a)) == pytest.approx(0.0)
+
+
+def test_selection_takes_the_extended_basis_only_when_it_wins_every_fold(tmp_path):
+    """Torque that needs l_db selects the extended basis; torque in the base span does not."""
+    cycles, _ = load_source(f"csv:{write_csv(tmp_path / 'd.csv', tasks=('LG', 'SA'))}")
+    kw = {"lam_grid": (1e-4, 1e-2), "weightings": ("per-cycle",), "stairs_weights": (1.0,)}
+    for truth, want in (({"c_lin": -0.8, "l_db": -0.4}, "extended"), ({"c_lin": -0.8}, "base")):
+        for c in cycles:
+            c.y_l, c.y_r = basis.evaluate_many(truth, *c.inputs(False))
+        sel = fitting.select(cycles, "wop", "subject", **kw)
+        assert sel.best.basis == want
+        res = fitting.fit(cycles, sel.best)
+        assert ("l_db" in res.coefficients) == (want == "extended")
+        assert {r["basis"] for r in sel.table} == {"base", "extended"}

@@ -16,7 +16,12 @@ Passivity classes (design notes, controller.md section 3):
   cons  u = alpha * grad V(theta) for a symmetric potential V: conservative, zero work per cycle.
   gyro  u_l = c(theta) * dtheta_r, u_r = -c(theta) * dtheta_l, c antisymmetric: zero power.
   diss  u = alpha * dtheta_own with alpha <= 0: damping.
-  leak  anything else (every phi term): power through the T_ext leak port, to be monitored.
+  leak  anything else (every phi term, and l_db): power through the T_ext leak port, to be
+        monitored.
+
+Basis sets for fitting: "base" is the design notes' basis (for WOP: strictly passive, no leak);
+"extended" adds the theta-only leak terms in EXTENDED_ONLY (the notes' "looser WOP"). A controller
+file may use any term of its mode; the set only says what a fit may choose from.
 """
 
 from __future__ import annotations
@@ -97,6 +102,11 @@ TERMS: tuple[BasisTerm, ...] = (
     BasisTerm("g_mix", "gyro", "a*b*(a - b)*db", "c = a*b*(a - b)"),
     # dissipative: coefficient constrained <= 0
     BasisTerm("d_visc", "diss", "da", "R >= 0 (alpha <= 0)"),
+    # leak without phi (extended basis only): the other hip's rate. Not gyroscopic (c = 1 is not
+    # antisymmetric), not damping (power 2*alpha*dtheta_l*dtheta_r is indefinite): with
+    # alpha < 0 it injects energy while the hips swing in antiphase, as in walking.
+    BasisTerm("l_db", "leak", "db", "power 2*alpha*dtheta_l*dtheta_r; injects in antiphase "
+              "if alpha < 0"),
     # leak (PHI only): global thigh angle g and pelvis angle s
     BasisTerm("p_sing", "leak", "sin(g)", "gravity-like thigh term"),
     BasisTerm("p_sinpsi", "leak", "sin(s)", "pelvis term, same for both hips"),
@@ -110,6 +120,8 @@ TERMS: tuple[BasisTerm, ...] = (
 # fmt: on
 
 BY_NAME: dict[str, BasisTerm] = {t.name: t for t in TERMS}
+BASIS_SETS = ("base", "extended")
+EXTENDED_ONLY = frozenset({"l_db"})
 
 
 def mode_terms(mode: str) -> tuple[BasisTerm, ...]:
@@ -117,6 +129,16 @@ def mode_terms(mode: str) -> tuple[BasisTerm, ...]:
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
     return tuple(t for t in TERMS if mode in t.modes)
+
+
+def fit_terms(mode: str, basis_set: str = "base") -> tuple[BasisTerm, ...]:
+    """Terms a fit of this mode may choose from: the base basis, or base + EXTENDED_ONLY."""
+    if basis_set not in BASIS_SETS:
+        raise ValueError(f"unknown basis set {basis_set!r}; allowed: {', '.join(BASIS_SETS)}")
+    terms = mode_terms(mode)
+    if basis_set == "base":
+        terms = tuple(t for t in terms if t.name not in EXTENDED_ONLY)
+    return terms
 
 
 def get(name: str) -> BasisTerm:

@@ -54,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--tasks", default=None,
                         help="comma-separated task families to train on (e.g. LG,SA,SD) or "
                         "'all' (default: Toe/Heel inclusion chosen by CV)")
+        sp.add_argument("--basis", choices=basis.BASIS_SETS, default=None,
+                        help="base, or extended = base + theta-only leak terms (a WOP fit then "
+                        "is no longer strictly passive); default: chosen by CV when --lam cv, "
+                        "else base")
         sp.add_argument("--solver", choices=("fista", "clarabel"), default="fista")
         sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
@@ -122,7 +126,7 @@ def _choose(args, cycles: Sequence[GaitCycle], mode: str):
         cfg = fitting.FitConfig(mode=mode, lam=lam, weighting=args.weighting or "per-family",
                                 stairs_weight=args.stairs_weight or 1.0,
                                 train_families=None if fams == "auto" else fams,
-                                solver=args.solver)
+                                solver=args.solver, basis=args.basis or "base")
         cv = fitting.cross_validate(cycles, cfg, args.holdout, _progress(args))
         return cfg, cv, None
     sel = fitting.select(
@@ -130,6 +134,7 @@ def _choose(args, cycles: Sequence[GaitCycle], mode: str):
         weightings=[args.weighting] if args.weighting else fitting.WEIGHTINGS,
         stairs_weights=[args.stairs_weight] if args.stairs_weight else (1.0, 2.0),
         family_options=None if fams == "auto" else [fams],
+        basis_sets=[args.basis] if args.basis else basis.BASIS_SETS,
         solver=args.solver, progress=_progress(args))
     return sel.best, sel.cv, sel
 
@@ -191,6 +196,8 @@ def cmd_fit(args) -> int:
                     "w0": cfg.w0,
                     "formula": "w_jk = m_jk / (sum(m) 2N mean(Y_jk^2)); per-family: m = 1 / "
                     "(tasks of that family for the subject); SA/SD x stairs_weight"},
+        "basis": {"set": cfg.basis, "terms": res.names,
+                  "extended_only": sorted(basis.EXTENDED_ONLY)},
         "lam": cfg.lam,
         "lam_on": "unit-norm columns of the stacked weighted design matrix",
         "column_scale": {n: float(s) for n, s in zip(res.names, res.scale, strict=True)},
@@ -213,7 +220,8 @@ def cmd_fit(args) -> int:
         "(see docs/controller.md)."))
     print(markdown_table({args.mode: cv}))
     print(f"\nwrote {args.out}: {len(nz)} of {len(res.coefficients)} terms nonzero; lam "
-          f"{cfg.lam:.3g}, weighting {cfg.weighting}, stairs x{cfg.stairs_weight:g}, trained on "
+          f"{cfg.lam:.3g}, basis {cfg.basis}, weighting {cfg.weighting}, "
+          f"stairs x{cfg.stairs_weight:g}, trained on "
           f"{'all' if cfg.train_families is None else '+'.join(cfg.train_families)}; "
           f"fit {res.seconds:.2f} s, CV/selection {cv_seconds:.1f} s")
     return 0
@@ -228,7 +236,7 @@ def _portable_argv(args) -> list[str]:
     out += ["--mode", args.mode, "--out", args.out.rstrip("/").split("/")[-1],
             "--holdout", args.holdout, "--lam", str(args.lam), "--solver", args.solver]
     for flag, v in (("--weighting", args.weighting), ("--stairs-weight", args.stairs_weight),
-                    ("--tasks", args.tasks)):
+                    ("--tasks", args.tasks), ("--basis", args.basis)):
         if v is not None:
             out += [flag, str(v)]
     return out

@@ -28,6 +28,7 @@ class FitConfig:
     train_families: tuple[str, ...] | None = None  # None: every family in the data
     w0: float = 1.0  # weight of u(0, 0)^2
     solver: str = "fista"
+    basis: str = "base"  # base | extended (adds the theta-only leak terms, basis.EXTENDED_ONLY)
 
     def describe(self) -> dict:
         d = asdict(self)
@@ -90,7 +91,7 @@ def cycle_weights(cycles: Sequence[GaitCycle], config: FitConfig) -> np.ndarray:
 
 def build_problem(cycles: Sequence[GaitCycle], config: FitConfig):
     """Stacked least-squares problem with unit-norm columns: (A, b, scale, nonpos, names)."""
-    names = [t.name for t in basis.mode_terms(config.mode)]
+    names = [t.name for t in basis.fit_terms(config.mode, config.basis)]
     need_phi = config.mode == "phi"
     w = cycle_weights(cycles, config)
     blocks, rhs = [], []
@@ -228,13 +229,16 @@ def select(cycles: Sequence[GaitCycle], mode: str, holdout: str = "subject", *,
            lam_grid: Sequence[float] = LAM_GRID, weightings: Sequence[str] = WEIGHTINGS,
            stairs_weights: Sequence[float] = (1.0, 2.0),
            family_options: Sequence[tuple[str, ...] | None] | None = None,
+           basis_sets: Sequence[str] = basis.BASIS_SETS,
            solver: str = "fista", progress: Callable[[str], None] | None = None) -> Selection:
-    """Choose task weighting, Toe/Heel inclusion and Lambda by cross-validation.
+    """Choose task weighting, Toe/Heel inclusion, Lambda and the basis set by cross-validation.
 
     Score per fold: mean over the target families (all but Toe/Heel) of the family-mean held-out
-    VAF. The configuration with the best mean score wins; with >= 5 folds the largest Lambda
-    within one standard error of it is taken instead (1-SE rule); with fewer folds the SE is
-    too noisy to use, so the best Lambda is taken.
+    VAF. Per basis set, the configuration with the best mean score wins; with >= 5 folds the
+    largest Lambda within one standard error of it is taken instead (1-SE rule); with fewer folds
+    the SE is too noisy to use, so the best Lambda is taken. The extended basis (more terms, a
+    power leak in WOP) replaces the base one only if its per-fold gain over the base winner has a
+    mean above its standard error (with 2 folds: it wins on both).
     """
     t0 = time.perf_counter()
     families = sorted({c.family for c in cycles})
@@ -245,44 +249,62 @@ def select(cycles: Sequence[GaitCycle], mode: str, holdout: str = "subject", *,
         family_options = [tuple(targets)]
         if any(f in EXTRA_FAMILIES for f in families):
             family_options.append(None)
+    n_folds = len(fold_keys(cycles, holdout))
     table: list[dict] = []
     results: dict[tuple, CVResult] = {}
-    combos = [(wt, sw, fo, lam) for wt in weightings for sw in stairs_weights
-              for fo in family_options for lam in lam_grid]
+    combos = [(bs, wt, sw, fo, lam) for bs in basis_sets for wt in weightings
+              for sw in stairs_weights for fo in family_options for lam in lam_grid]
     n_fits = 0
-    for i, (wt, sw, fo, lam) in enumerate(combos):
+    for i, (bs, wt, sw, fo, lam) in enumerate(combos):
         cfg = FitConfig(mode=mode, lam=lam, weighting=wt, stairs_weight=sw, train_families=fo,
-                        solver=solver)
+                        solver=solver, basis=bs)
         cv = cross_validate(cycles, cfg, holdout)
         n_fits += cv.n_fits
         s = cv.family_score(targets)
-        results[(wt, sw, fo, lam)] = cv
-        table.append({"weighting": wt, "stairs_weight": sw,
+        results[(bs, wt, sw, fo, lam)] = cv
+        table.append({"basis": bs, "weighting": wt, "stairs_weight": sw,
                       "train_families": list(fo) if fo else "all", "lam": lam,
                       "score_mean": float(s.mean()),
-                      "score_se": float(s.std(ddof=1) / math.sqrt(s.size)) if s.size > 1 else 0.0})
+                      "score_se": float(s.std(ddof=1) / math.sqrt(s.size)) if s.size > 1 else 0.0,
+                      "score_folds": [float(x) for x in s]})
         if progress:
-            progress(f"[{i + 1}/{len(combos)}] {mode} weighting={wt} stairs={sw:g} "
+            progress(f"[{i + 1}/{len(combos)}] {mode} basis={bs} weighting={wt} stairs={sw:g} "
                      f"train={'all' if fo is None else '+'.join(fo)} lam={lam:.1e}: "
                      f"VAF {s.mean():.2f}")
-    best_row = max(table, key=lambda r: r["score_mean"])
-    same = [r for r in table if (r["weighting"], r["stairs_weight"], r["train_families"]) ==
-            (best_row["weighting"], best_row["stairs_weight"], best_row["train_families"])]
-    n_folds = len(fold_keys(cycles, holdout))
+    winners = {}
+    for bs in basis_sets:
+        rows = [r for r in table if r["basis"] == bs]
+        best_row = max(rows, key=lambda r: r["score_mean"])
+        same = [r for r in rows if (r["weighting"], r["stairs_weight"], r["train_families"]) ==
+                (best_row["weighting"], best_row["stairs_weight"], best_row["train_families"])]
+        if n_folds >= MIN_FOLDS_1SE:
+            ok = [r for r in same
+                  if r["score_mean"] >= best_row["score_mean"] - best_row["score_se"]]
+            winners[bs] = max(ok, key=lambda r: r["lam"])
+        else:
+            winners[bs] = best_row
     if n_folds >= MIN_FOLDS_1SE:
-        ok = [r for r in same if r["score_mean"] >= best_row["score_mean"] - best_row["score_se"]]
-        chosen = max(ok, key=lambda r: r["lam"])
         lam_rule = "the largest Lambda within one SE (over folds) of its best score (1-SE rule)"
     else:
-        chosen = best_row
         lam_rule = (f"the Lambda with the best mean score (only {n_folds} folds: the 1-SE rule "
                     f"needs >= {MIN_FOLDS_1SE})")
+    chosen = winners[basis_sets[0]]
+    for bs in basis_sets[1:]:
+        gain = np.array(winners[bs]["score_folds"]) - np.array(chosen["score_folds"])
+        se = float(gain.std(ddof=1) / math.sqrt(gain.size)) if gain.size > 1 else math.inf
+        if gain.mean() > se:
+            chosen = winners[bs]
     fo = None if chosen["train_families"] == "all" else tuple(chosen["train_families"])
     best = FitConfig(mode=mode, lam=chosen["lam"], weighting=chosen["weighting"],
-                     stairs_weight=chosen["stairs_weight"], train_families=fo, solver=solver)
-    cv = results[(best.weighting, best.stairs_weight, fo, best.lam)]
+                     stairs_weight=chosen["stairs_weight"], train_families=fo, solver=solver,
+                     basis=chosen["basis"])
+    cv = results[(best.basis, best.weighting, best.stairs_weight, fo, best.lam)]
     rule = ("score = mean over target families " + "/".join(targets) + " of held-out VAF; "
-            "best (weighting, stairs weight, training families) by mean score, then " + lam_rule)
+            "per basis set, best (weighting, stairs weight, training families) by mean score, "
+            "then " + lam_rule)
+    if len(basis_sets) > 1:
+        rule += ("; a larger basis set replaces " + basis_sets[0] + " only if its per-fold "
+                 "score gain over the " + basis_sets[0] + " winner has mean > SE")
     return Selection(best, cv, table, rule, time.perf_counter() - t0, n_fits)
 
 
