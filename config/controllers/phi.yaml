@@ -34,7 +34,7 @@ terms:
   p_cosg: 0.02793281791338211
 provenance:
   tool: movex-fit 0.1.0
-  created: '2026-12-14T10:49:07+00:00'
+  created: '2026-12-14T11:08:32+00:00'
   command: movex-fit fit --data bovi2011:<bovi2011> --mode phi --out phi.yaml --holdout group --lam cv
     --solver fista
   data:
@@ -56,6 +56,32 @@ provenance:
     w0: 1.0
     formula: 'w_jk = m_jk / (sum(m) 2N mean(Y_jk^2)); per-family: m = 1 / (tasks of that family for the
       subject); SA/SD x stairs_weight'
+  basis:
+    set: base
+    terms:
+    - c_lin
+    - c_sq
+    - c_cub
+    - c_cross
+    - c_mix
+    - c_sin
+    - c_sindiff
+    - g_lin
+    - g_sq
+    - g_cub
+    - g_sin
+    - g_mix
+    - d_visc
+    - p_sing
+    - p_sinpsi
+    - p_g
+    - p_g2
+    - p_g3
+    - p_dg
+    - p_gdg
+    - p_cosg
+    extended_only:
+    - l_db
   lam: 0.03162277660168379
   lam_on: unit-norm columns of the stacked weighted design matrix
   column_scale:
@@ -88,8 +114,8 @@ provenance:
     rows: 2802
     cycles: 14
   nonzero_terms: 9
-  fit_seconds: 0.023
-  cv_seconds: 37.678
+  fit_seconds: 0.017
+  cv_seconds: 55.507
   cv:
     holdout: group
     folds:
@@ -151,9 +177,10 @@ provenance:
         vaf_sd: 15.78085487567918
         n_folds: 2
   selection:
-    rule: 'score = mean over target families LG/SA/SD of held-out VAF; best (weighting, stairs weight,
-      training families) by mean score, then the Lambda with the best mean score (only 2 folds: the 1-SE
-      rule needs >= 5)'
+    rule: 'score = mean over target families LG/SA/SD of held-out VAF; per basis set, best (weighting,
+      stairs weight, training families) by mean score, then the Lambda with the best mean score (only
+      2 folds: the 1-SE rule needs >= 5); a larger basis set replaces base only if its per-fold score
+      gain over the base winner has mean > SE'
     lam_grid:
     - 0.0001
     - 0.00031622776601683794
@@ -164,9 +191,10 @@ provenance:
     - 0.1
     - 0.31622776601683794
     - 1.0
-    fits: 144
+    fits: 288
     table:
-    - weighting: per-cycle
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -175,7 +203,11 @@ provenance:
       lam: 0.0001
       score_mean: 30.570749413897914
       score_se: 10.645970626266113
-    - weighting: per-cycle
+      score_folds:
+      - 19.9247787876318
+      - 41.21672004016403
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -184,7 +216,11 @@ provenance:
       lam: 0.00031622776601683794
       score_mean: 40.23732743229425
       score_se: 7.611114394230529
-    - weighting: per-cycle
+      score_folds:
+      - 32.62621303806372
+      - 47.84844182652478
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -193,7 +229,11 @@ provenance:
       lam: 0.001
       score_mean: 50.44395351929475
       score_se: 4.961428127515969
-    - weighting: per-cycle
+      score_folds:
+      - 45.482525391778786
+      - 55.405381646810724
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -202,7 +242,11 @@ provenance:
       lam: 0.0031622776601683794
       score_mean: 58.58710644548954
       score_se: 1.3999461935613837
-    - weighting: per-cycle
+      score_folds:
+      - 59.98705263905092
+      - 57.187160251928155
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -211,7 +255,11 @@ provenance:
       lam: 0.01
       score_mean: 59.66540837105845
       score_se: 3.3706719435364576
-    - weighting: per-cycle
+      score_folds:
+      - 63.036080314594905
+      - 56.29473642752199
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -220,7 +268,11 @@ provenance:
       lam: 0.03162277660168379
       score_mean: 59.109065740203135
       score_se: 7.342341056952716
-    - weighting: per-cycle
+      score_folds:
+      - 66.45140679715585
+      - 51.76672468325042
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -229,7 +281,11 @@ provenance:
       lam: 0.1
       score_mean: 56.23645531603717
       score_se: 6.914714372123555
-    - weighting: per-cycle
+      score_folds:
+      - 63.15116968816073
+      - 49.32174094391362
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -238,7 +294,11 @@ provenance:
       lam: 0.31622776601683794
       score_mean: 45.67466097229598
       score_se: 7.577239700176395
-    - weighting: per-cycle
+      score_folds:
+      - 53.25190067247238
+      - 38.09742127211959
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families:
       - LG
@@ -247,61 +307,101 @@ provenance:
       lam: 1.0
       score_mean: 26.07474010662272
       score_se: 1.6525610437330212
-    - weighting: per-cycle
+      score_folds:
+      - 24.4221790628897
+      - 27.727301150355743
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.0001
       score_mean: 55.654267169831286
       score_se: 1.0460244243141759
-    - weighting: per-cycle
+      score_folds:
+      - 56.70029159414546
+      - 54.60824274551711
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.00031622776601683794
       score_mean: 56.45573340281909
       score_se: 1.1254040434801489
-    - weighting: per-cycle
+      score_folds:
+      - 57.58113744629924
+      - 55.33032935933894
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.001
       score_mean: 57.56857117688122
       score_se: 1.7867338820341025
-    - weighting: per-cycle
+      score_folds:
+      - 59.35530505891532
+      - 55.781837294847115
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.0031622776601683794
       score_mean: 57.95211310456449
       score_se: 2.593486001292177
-    - weighting: per-cycle
+      score_folds:
+      - 60.54559910585667
+      - 55.35862710327231
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.01
       score_mean: 58.036567824289385
       score_se: 2.955554386285442
-    - weighting: per-cycle
+      score_folds:
+      - 60.99212221057483
+      - 55.08101343800394
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.03162277660168379
       score_mean: 58.43635202608992
       score_se: 8.354202354732653
-    - weighting: per-cycle
+      score_folds:
+      - 66.79055438082257
+      - 50.082149671357264
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.1
       score_mean: 55.83318115029478
       score_se: 8.27055613313222
-    - weighting: per-cycle
+      score_folds:
+      - 64.103737283427
+      - 47.56262501716255
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 0.31622776601683794
       score_mean: 44.63174080570013
       score_se: 9.2483582095349
-    - weighting: per-cycle
+      score_folds:
+      - 53.88009901523503
+      - 35.383382596165234
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 1.0
       train_families: all
       lam: 1.0
       score_mean: 28.023858240348062
       score_se: 2.0720496364787233
-    - weighting: per-cycle
+      score_folds:
+      - 25.95180860386934
+      - 30.095907876826786
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -310,7 +410,11 @@ provenance:
       lam: 0.0001
       score_mean: 22.01621702110271
       score_se: 7.18434965378193
-    - weighting: per-cycle
+      score_folds:
+      - 14.83186736732078
+      - 29.20056667488464
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -319,7 +423,11 @@ provenance:
       lam: 0.00031622776601683794
       score_mean: 33.02972413552706
       score_se: 5.831607382190245
-    - weighting: per-cycle
+      score_folds:
+      - 27.19811675333682
+      - 38.86133151771731
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -328,7 +436,11 @@ provenance:
       lam: 0.001
       score_mean: 49.022039008936815
       score_se: 3.900121695785994
-    - weighting: per-cycle
+      score_folds:
+      - 45.12191731315082
+      - 52.922160704722806
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -337,7 +449,11 @@ provenance:
       lam: 0.0031622776601683794
       score_mean: 57.63821146721825
       score_se: 0.18971471073010093
-    - weighting: per-cycle
+      score_folds:
+      - 57.82792617794835
+      - 57.44849675648815
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -346,7 +462,11 @@ provenance:
       lam: 0.01
       score_mean: 59.791736583008145
       score_se: 2.4728108333444285
-    - weighting: per-cycle
+      score_folds:
+      - 62.26454741635257
+      - 57.31892574966371
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -355,7 +475,11 @@ provenance:
       lam: 0.03162277660168379
       score_mean: 60.0224129841268
       score_se: 6.095796303681411
-    - weighting: per-cycle
+      score_folds:
+      - 66.11820928780821
+      - 53.92661668044539
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -364,7 +488,11 @@ provenance:
       lam: 0.1
       score_mean: 56.93630263631363
       score_se: 4.724095696395867
-    - weighting: per-cycle
+      score_folds:
+      - 61.6603983327095
+      - 52.21220693991776
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -373,7 +501,11 @@ provenance:
       lam: 0.31622776601683794
       score_mean: 46.92815100083608
       score_se: 4.783790436512397
-    - weighting: per-cycle
+      score_folds:
+      - 51.71194143734848
+      - 42.144360564323684
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families:
       - LG
@@ -382,61 +514,101 @@ provenance:
       lam: 1.0
       score_mean: 20.76522528555112
       score_se: 2.5181841337183926
-    - weighting: per-cycle
+      score_folds:
+      - 18.24704115183273
+      - 23.283409419269514
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.0001
       score_mean: 50.11480745877426
       score_se: 0.9517879789594588
-    - weighting: per-cycle
+      score_folds:
+      - 51.06659543773372
+      - 49.1630194798148
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.00031622776601683794
       score_mean: 52.11878253021319
       score_se: 0.436731933873645
-    - weighting: per-cycle
+      score_folds:
+      - 52.55551446408683
+      - 51.68205059633954
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.001
       score_mean: 55.39881506166384
       score_se: 0.12939914438660693
-    - weighting: per-cycle
+      score_folds:
+      - 55.26941591727723
+      - 55.52821420605044
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.0031622776601683794
       score_mean: 58.37364028505952
       score_se: 2.37339357775981
-    - weighting: per-cycle
+      score_folds:
+      - 60.74703386281933
+      - 56.00024670729971
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.01
       score_mean: 58.55699789861457
       score_se: 2.526629786312764
-    - weighting: per-cycle
+      score_folds:
+      - 61.08362768492733
+      - 56.0303681123018
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.03162277660168379
       score_mean: 59.01694177784964
       score_se: 7.083971010637373
-    - weighting: per-cycle
+      score_folds:
+      - 66.10091278848701
+      - 51.93297076721226
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.1
       score_mean: 56.82479951378708
       score_se: 5.781586848832518
-    - weighting: per-cycle
+      score_folds:
+      - 62.606386362619595
+      - 51.04321266495456
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 0.31622776601683794
       score_mean: 46.67421221039706
       score_se: 6.223775561936154
-    - weighting: per-cycle
+      score_folds:
+      - 52.89798777233321
+      - 40.4504366484609
+    - basis: base
+      weighting: per-cycle
       stairs_weight: 2.0
       train_families: all
       lam: 1.0
       score_mean: 23.049961871984085
       score_se: 2.6339340043250417
-    - weighting: per-family
+      score_folds:
+      - 20.416027867659043
+      - 25.683895876309126
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -445,7 +617,11 @@ provenance:
       lam: 0.0001
       score_mean: 4.926879526234833
       score_se: 0.7220937679585515
-    - weighting: per-family
+      score_folds:
+      - 5.648973294193385
+      - 4.204785758276282
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -454,7 +630,11 @@ provenance:
       lam: 0.00031622776601683794
       score_mean: 19.283522243063118
       score_se: 0.993031958155118
-    - weighting: per-family
+      score_folds:
+      - 18.290490284908
+      - 20.276554201218236
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -463,7 +643,11 @@ provenance:
       lam: 0.001
       score_mean: 48.49939396438096
       score_se: 3.4447580394685993
-    - weighting: per-family
+      score_folds:
+      - 45.05463592491236
+      - 51.94415200384956
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -472,7 +656,11 @@ provenance:
       lam: 0.0031622776601683794
       score_mean: 55.728911075827604
       score_se: 1.9722997836486653
-    - weighting: per-family
+      score_folds:
+      - 53.75661129217894
+      - 57.70121085947627
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -481,7 +669,11 @@ provenance:
       lam: 0.01
       score_mean: 59.36909834069749
       score_se: 1.146580846136029
-    - weighting: per-family
+      score_folds:
+      - 60.51567918683352
+      - 58.222517494561465
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -490,7 +682,11 @@ provenance:
       lam: 0.03162277660168379
       score_mean: 60.715427820703056
       score_se: 3.463951841603002
-    - weighting: per-family
+      score_folds:
+      - 64.17937966230606
+      - 57.25147597910006
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -499,7 +695,11 @@ provenance:
       lam: 0.1
       score_mean: 55.636071179219826
       score_se: 1.3916177449717215
-    - weighting: per-family
+      score_folds:
+      - 57.02768892419155
+      - 54.24445343424811
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -508,7 +708,11 @@ provenance:
       lam: 0.31622776601683794
       score_mean: 46.09945608791095
       score_se: 1.291659298921349
-    - weighting: per-family
+      score_folds:
+      - 47.391115386832304
+      - 44.807796788989606
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families:
       - LG
@@ -517,61 +721,101 @@ provenance:
       lam: 1.0
       score_mean: 14.12482134389573
       score_se: 3.9995441675403836
-    - weighting: per-family
+      score_folds:
+      - 10.125277176355347
+      - 18.124365511436114
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.0001
       score_mean: 50.118637757329424
       score_se: 2.701768750749778
-    - weighting: per-family
+      score_folds:
+      - 52.8204065080792
+      - 47.416869006579645
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.00031622776601683794
       score_mean: 51.33317915055815
       score_se: 1.6058206721762145
-    - weighting: per-family
+      score_folds:
+      - 52.93899982273437
+      - 49.72735847838194
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.001
       score_mean: 53.4164122764368
       score_se: 0.5316536485420862
-    - weighting: per-family
+      score_folds:
+      - 53.948065924978884
+      - 52.88475862789471
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.0031622776601683794
       score_mean: 56.99456934946486
       score_se: 3.227901287053967
-    - weighting: per-family
+      score_folds:
+      - 60.22247063651883
+      - 53.76666806241089
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.01
       score_mean: 58.09448149310951
       score_se: 3.307606854072283
-    - weighting: per-family
+      score_folds:
+      - 61.402088347181795
+      - 54.78687463903723
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.03162277660168379
       score_mean: 58.13173960879249
       score_se: 6.54752287258055
-    - weighting: per-family
+      score_folds:
+      - 64.67926248137304
+      - 51.58421673621194
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.1
       score_mean: 56.7508918178215
       score_se: 4.7769343906028965
-    - weighting: per-family
+      score_folds:
+      - 61.52782620842439
+      - 51.9739574272186
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 0.31622776601683794
       score_mean: 47.121330380117904
       score_se: 5.3909243924281744
-    - weighting: per-family
+      score_folds:
+      - 52.51225477254608
+      - 41.73040598768973
+    - basis: base
+      weighting: per-family
       stairs_weight: 1.0
       train_families: all
       lam: 1.0
       score_mean: 20.98965670950488
       score_se: 3.875440906934663
-    - weighting: per-family
+      score_folds:
+      - 17.114215802570218
+      - 24.865097616439545
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -580,7 +824,11 @@ provenance:
       lam: 0.0001
       score_mean: -12.231185673307515
       score_se: 9.452370043536904
-    - weighting: per-family
+      score_folds:
+      - -2.77881562977061
+      - -21.68355571684442
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -589,7 +837,11 @@ provenance:
       lam: 0.00031622776601683794
       score_mean: 5.8141110455507095
       score_se: 4.655738393959959
-    - weighting: per-family
+      score_folds:
+      - 10.469849439510668
+      - 1.1583726515907504
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -598,7 +850,11 @@ provenance:
       lam: 0.001
       score_mean: 45.16344686180865
       score_se: 3.2389495884811375
-    - weighting: per-family
+      score_folds:
+      - 41.92449727332752
+      - 48.40239645028979
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -607,7 +863,11 @@ provenance:
       lam: 0.0031622776601683794
       score_mean: 54.03421776645905
       score_se: 2.5329793410703267
-    - weighting: per-family
+      score_folds:
+      - 51.50123842538872
+      - 56.567197107529374
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -616,7 +876,11 @@ provenance:
       lam: 0.01
       score_mean: 58.176917997912454
       score_se: 1.9732006446176626
-    - weighting: per-family
+      score_folds:
+      - 60.15011864253012
+      - 56.20371735329479
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -625,7 +889,11 @@ provenance:
       lam: 0.03162277660168379
       score_mean: 59.81905246030245
       score_se: 1.8051126467299952
-    - weighting: per-family
+      score_folds:
+      - 61.62416510703245
+      - 58.013939813572456
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -634,7 +902,11 @@ provenance:
       lam: 0.1
       score_mean: 52.32523854527119
       score_se: 0.742504108415769
-    - weighting: per-family
+      score_folds:
+      - 51.582734436855425
+      - 53.06774265368696
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -643,7 +915,11 @@ provenance:
       lam: 0.31622776601683794
       score_mean: 44.1365837149266
       score_se: 0.9327999465473801
-    - weighting: per-family
+      score_folds:
+      - 43.20378376837922
+      - 45.06938366147398
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families:
       - LG
@@ -652,57 +928,924 @@ provenance:
       lam: 1.0
       score_mean: 11.971399542559634
       score_se: 3.62886989411763
-    - weighting: per-family
+      score_folds:
+      - 8.342529648442005
+      - 15.600269436677266
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.0001
       score_mean: 38.45817584778213
       score_se: 5.97742230464889
-    - weighting: per-family
+      score_folds:
+      - 44.43559815243102
+      - 32.48075354313324
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.00031622776601683794
       score_mean: 43.740353153918846
       score_se: 1.5063426682030394
-    - weighting: per-family
+      score_folds:
+      - 45.246695822121886
+      - 42.23401048571581
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.001
       score_mean: 50.063136042620314
       score_se: 2.007576082758831
-    - weighting: per-family
+      score_folds:
+      - 48.05555995986148
+      - 52.070712125379146
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.0031622776601683794
       score_mean: 56.59256243297813
       score_se: 1.7175951220201249
-    - weighting: per-family
+      score_folds:
+      - 58.31015755499825
+      - 54.874967310958
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.01
       score_mean: 58.733345519461906
       score_se: 1.996247951307641
-    - weighting: per-family
+      score_folds:
+      - 60.729593470769544
+      - 56.73709756815426
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.03162277660168379
       score_mean: 59.54032472383556
       score_se: 3.9671780273816633
-    - weighting: per-family
+      score_folds:
+      - 63.507502751217224
+      - 55.5731466964539
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.1
       score_mean: 56.30803599329857
       score_se: 1.8646243037826196
-    - weighting: per-family
+      score_folds:
+      - 58.17266029708119
+      - 54.44341168951595
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 0.31622776601683794
       score_mean: 46.89104401047513
       score_se: 2.2686711188190745
-    - weighting: per-family
+      score_folds:
+      - 49.1597151292942
+      - 44.62237289165605
+    - basis: base
+      weighting: per-family
       stairs_weight: 2.0
       train_families: all
       lam: 1.0
       score_mean: 15.740349408309278
       score_se: 4.4302962889439685
+      score_folds:
+      - 11.310053119365309
+      - 20.170645697253246
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0001
+      score_mean: 38.422202620097835
+      score_se: 9.13130316224933
+      score_folds:
+      - 29.290899457848507
+      - 47.553505782347166
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.00031622776601683794
+      score_mean: 47.307110143959356
+      score_se: 6.225759154141712
+      score_folds:
+      - 41.08135098981764
+      - 53.53286929810107
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.001
+      score_mean: 56.258762443626225
+      score_se: 2.9546584691049524
+      score_folds:
+      - 53.304103974521276
+      - 59.21342091273118
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0031622776601683794
+      score_mean: 61.85598125935587
+      score_se: 0.22621693339550217
+      score_folds:
+      - 62.08219819275137
+      - 61.629764325960366
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.01
+      score_mean: 62.67231830962969
+      score_se: 1.8602075884316098
+      score_folds:
+      - 64.5325258980613
+      - 60.812110721198074
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.03162277660168379
+      score_mean: 60.44677528126742
+      score_se: 5.0507572270071
+      score_folds:
+      - 65.49753250827452
+      - 55.39601805426032
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.1
+      score_mean: 58.73457282818449
+      score_se: 4.662610069637124
+      score_folds:
+      - 63.397182897821615
+      - 54.071962758547365
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.31622776601683794
+      score_mean: 49.41112429542683
+      score_se: 8.00821390372116
+      score_folds:
+      - 57.419338199147994
+      - 41.402910391705674
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 1.0
+      score_mean: 26.07474010662272
+      score_se: 1.6525610437330212
+      score_folds:
+      - 24.4221790628897
+      - 27.727301150355743
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.0001
+      score_mean: 58.51184247386128
+      score_se: 1.1997609636109023
+      score_folds:
+      - 57.31208151025038
+      - 59.711603437472185
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.00031622776601683794
+      score_mean: 59.243252169111415
+      score_se: 1.2954687851124724
+      score_folds:
+      - 57.947783383998946
+      - 60.53872095422389
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.001
+      score_mean: 60.0461044207871
+      score_se: 0.7922900633914374
+      score_folds:
+      - 59.25381435739567
+      - 60.838394484178544
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.0031622776601683794
+      score_mean: 61.36938801905069
+      score_se: 0.8085250406832891
+      score_folds:
+      - 62.17791305973398
+      - 60.5608629783674
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.01
+      score_mean: 61.053700480869324
+      score_se: 1.1018754873060637
+      score_folds:
+      - 62.15557596817539
+      - 59.951824993563264
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.03162277660168379
+      score_mean: 60.599885364381734
+      score_se: 6.049121946984787
+      score_folds:
+      - 66.64900731136652
+      - 54.550763417396944
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.1
+      score_mean: 59.11370404392507
+      score_se: 6.341514731078742
+      score_folds:
+      - 65.45521877500381
+      - 52.77218931284633
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.31622776601683794
+      score_mean: 49.13633056485662
+      score_se: 8.929167989971369
+      score_folds:
+      - 58.06549855482799
+      - 40.20716257488525
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 1.0
+      train_families: all
+      lam: 1.0
+      score_mean: 28.023858240348062
+      score_se: 2.0720496364787233
+      score_folds:
+      - 25.95180860386934
+      - 30.095907876826786
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0001
+      score_mean: 28.441901722420106
+      score_se: 7.3114608247441
+      score_folds:
+      - 21.130440897676007
+      - 35.75336254716421
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.00031622776601683794
+      score_mean: 39.01294083491537
+      score_se: 5.990087676101569
+      score_folds:
+      - 33.022853158813795
+      - 45.003028511016936
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.001
+      score_mean: 54.09518527744558
+      score_se: 3.3777613465766545
+      score_folds:
+      - 50.717423930868925
+      - 57.472946624022235
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0031622776601683794
+      score_mean: 61.68097746922486
+      score_se: 0.5560863180998723
+      score_folds:
+      - 61.124891151124984
+      - 62.23706378732473
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.01
+      score_mean: 63.33022660196066
+      score_se: 0.7800067966829579
+      score_folds:
+      - 64.11023339864362
+      - 62.5502198052777
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.03162277660168379
+      score_mean: 62.08570170924853
+      score_se: 3.3592943787232414
+      score_folds:
+      - 65.44499608797177
+      - 58.72640733052529
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.1
+      score_mean: 59.73712404867585
+      score_se: 1.8880402229811926
+      score_folds:
+      - 61.62516427165705
+      - 57.84908382569466
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.31622776601683794
+      score_mean: 50.79690361988297
+      score_se: 5.605786377784379
+      score_folds:
+      - 56.402689997667345
+      - 45.191117242098585
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 1.0
+      score_mean: 20.76522528555112
+      score_se: 2.5181841337183926
+      score_folds:
+      - 18.24704115183273
+      - 23.283409419269514
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.0001
+      score_mean: 54.08417514359668
+      score_se: 0.507767112611198
+      score_folds:
+      - 53.57640803098548
+      - 54.59194225620788
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.00031622776601683794
+      score_mean: 55.77892272027887
+      score_se: 0.931572050091578
+      score_folds:
+      - 54.847350670187296
+      - 56.71049477037045
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.001
+      score_mean: 59.331174312481025
+      score_se: 1.5359026442593586
+      score_folds:
+      - 57.795271668221666
+      - 60.867076956740384
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.0031622776601683794
+      score_mean: 61.1003337260486
+      score_se: 0.25059427461093975
+      score_folds:
+      - 60.849739451437664
+      - 61.35092800065954
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.01
+      score_mean: 62.18852861945841
+      score_se: 0.2864997525608004
+      score_folds:
+      - 62.47502837201921
+      - 61.90202886689761
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.03162277660168379
+      score_mean: 61.71804317097644
+      score_se: 4.482922847084637
+      score_folds:
+      - 66.20096601806108
+      - 57.235120323891806
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.1
+      score_mean: 60.1862225056708
+      score_se: 3.115135070479933
+      score_folds:
+      - 63.301357576150735
+      - 57.07108743519087
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.31622776601683794
+      score_mean: 51.222878890738315
+      score_se: 6.499353387283551
+      score_folds:
+      - 57.72223227802186
+      - 44.72352550345476
+    - basis: extended
+      weighting: per-cycle
+      stairs_weight: 2.0
+      train_families: all
+      lam: 1.0
+      score_mean: 23.049961871984085
+      score_se: 2.6339340043250417
+      score_folds:
+      - 20.416027867659043
+      - 25.683895876309126
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0001
+      score_mean: 6.738415397529369
+      score_se: 2.786662551311957
+      score_folds:
+      - 3.951752846217412
+      - 9.525077948841327
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.00031622776601683794
+      score_mean: 20.93259508619763
+      score_se: 4.512475998042391
+      score_folds:
+      - 16.42011908815524
+      - 25.445071084240023
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.001
+      score_mean: 51.82962650558501
+      score_se: 4.810756953227791
+      score_folds:
+      - 47.018869552357216
+      - 56.6403834588128
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0031622776601683794
+      score_mean: 61.942462911591306
+      score_se: 1.4281258678940283
+      score_folds:
+      - 60.514337043697275
+      - 63.37058877948533
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.01
+      score_mean: 62.8346272625184
+      score_se: 1.0022095279406924
+      score_folds:
+      - 61.83241773457771
+      - 63.836836790459095
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.03162277660168379
+      score_mean: 63.31901516450495
+      score_se: 0.1101631782793575
+      score_folds:
+      - 63.20885198622559
+      - 63.429178342784304
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.1
+      score_mean: 58.96666922280069
+      score_se: 2.1406602872381946
+      score_folds:
+      - 56.82600893556249
+      - 61.10732951003888
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.31622776601683794
+      score_mean: 50.15849624216603
+      score_se: 1.8584361254786614
+      score_folds:
+      - 52.01693236764469
+      - 48.30006011668737
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 1.0
+      score_mean: 14.124821343895704
+      score_se: 3.9995441675404106
+      score_folds:
+      - 10.125277176355292
+      - 18.124365511436114
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.0001
+      score_mean: 52.83220470027587
+      score_se: 0.519837257149895
+      score_folds:
+      - 52.31236744312597
+      - 53.35204195742576
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.00031622776601683794
+      score_mean: 54.36127327210422
+      score_se: 1.6919366820789463
+      score_folds:
+      - 52.669336590025274
+      - 56.05320995418317
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.001
+      score_mean: 56.65871918070117
+      score_se: 2.474093488753869
+      score_folds:
+      - 54.1846256919473
+      - 59.13281266945504
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.0031622776601683794
+      score_mean: 60.357876358812916
+      score_se: 0.1653611583502865
+      score_folds:
+      - 60.5232375171632
+      - 60.19251520046263
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.01
+      score_mean: 61.900139138306514
+      score_se: 0.5933436172781548
+      score_folds:
+      - 62.493482755584665
+      - 61.306795521028356
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.03162277660168379
+      score_mean: 61.68481006474235
+      score_se: 3.088296563046246
+      score_folds:
+      - 64.7731066277886
+      - 58.5965135016961
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.1
+      score_mean: 60.09996016746351
+      score_se: 0.6900350190968325
+      score_folds:
+      - 60.78999518656034
+      - 59.409925148366675
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 0.31622776601683794
+      score_mean: 52.732990580520706
+      score_se: 5.085313178675807
+      score_folds:
+      - 57.81830375919651
+      - 47.647677401844895
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 1.0
+      train_families: all
+      lam: 1.0
+      score_mean: 21.429443446835275
+      score_se: 3.4356541696042697
+      score_folds:
+      - 17.993789277231006
+      - 24.865097616439545
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0001
+      score_mean: -15.208629247253324
+      score_se: 1.7831108548314532
+      score_folds:
+      - -13.42551839242187
+      - -16.991740102084776
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.00031622776601683794
+      score_mean: 3.830998458620004
+      score_se: 2.5362390732498543
+      score_folds:
+      - 1.2947593853701491
+      - 6.367237531869859
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.001
+      score_mean: 45.257342984179274
+      score_se: 7.517044500055245
+      score_folds:
+      - 37.74029848412403
+      - 52.77438748423452
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.0031622776601683794
+      score_mean: 60.65578607312266
+      score_se: 2.0745195923357898
+      score_folds:
+      - 58.58126648078687
+      - 62.73030566545845
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.01
+      score_mean: 61.332121899221825
+      score_se: 1.0885353694287545
+      score_folds:
+      - 60.24358652979307
+      - 62.42065726865058
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.03162277660168379
+      score_mean: 61.59631544779778
+      score_se: 3.5555928841200277
+      score_folds:
+      - 58.040722563677754
+      - 65.15190833191781
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.1
+      score_mean: 57.17433328632993
+      score_se: 3.259663985173716
+      score_folds:
+      - 53.914669301156216
+      - 60.43399727150365
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 0.31622776601683794
+      score_mean: 48.50621530564523
+      score_se: 0.5316082923355516
+      score_folds:
+      - 47.97460701330967
+      - 49.037823597980776
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families:
+      - LG
+      - SA
+      - SD
+      lam: 1.0
+      score_mean: 11.971399542559634
+      score_se: 3.628869894117632
+      score_folds:
+      - 8.342529648442001
+      - 15.600269436677266
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.0001
+      score_mean: 41.67519999483243
+      score_se: 2.5718631915362518
+      score_folds:
+      - 44.247063186368685
+      - 39.10333680329618
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.00031622776601683794
+      score_mean: 47.23374856401377
+      score_se: 1.6207618664152077
+      score_folds:
+      - 45.612986697598565
+      - 48.85451043042898
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.001
+      score_mean: 53.2850914214643
+      score_se: 5.72934209565576
+      score_folds:
+      - 47.55574932580854
+      - 59.01443351712006
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.0031622776601683794
+      score_mean: 60.03085752117683
+      score_se: 1.2575104497308978
+      score_folds:
+      - 58.773347071445926
+      - 61.28836797090772
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.01
+      score_mean: 61.920964842301025
+      score_se: 1.2399201791508005
+      score_folds:
+      - 60.681044663150224
+      - 63.160885021451826
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.03162277660168379
+      score_mean: 62.64961191015816
+      score_se: 0.4498353931346415
+      score_folds:
+      - 62.199776517023516
+      - 63.0994473032928
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.1
+      score_mean: 59.96840375294626
+      score_se: 2.60681783373796
+      score_folds:
+      - 57.3615859192083
+      - 62.57522158668422
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 0.31622776601683794
+      score_mean: 52.12570510170501
+      score_se: 2.017073478281265
+      score_folds:
+      - 54.14277857998627
+      - 50.10863162342374
+    - basis: extended
+      weighting: per-family
+      stairs_weight: 2.0
+      train_families: all
+      lam: 1.0
+      score_mean: 15.86835702636374
+      score_se: 4.302288670889507
+      score_folds:
+      - 11.566068355474231
+      - 20.170645697253246

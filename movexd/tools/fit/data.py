@@ -216,8 +216,9 @@ def load_bovi2011(directory: str) -> tuple[list[GaitCycle], SourceInfo]:
         hip = np.deg2rad(arr[:, 0])
         phi = hip + np.deg2rad(arr[:, 2])  # thigh = hip flexion + pelvis tilt (README)
         y = -arr[:, 1]  # extensor-positive in the source
-        # The group-mean curves are not periodic (stair ascent: 67 deg at 0 %, 19 deg at 100 %),
-        # so differentiate without wrapping, over all 101 samples, then keep 0..99 % so that
+        # The group-mean curves are not periodic (stair ascent: 67 deg at 0 %, 19 deg at 100 %:
+        # the stair strides end on the landing/floor, see docs/controller.md), so differentiate
+        # without wrapping, over all 101 samples, then keep 0..99 % so that
         # the half-cycle shift for the other leg is exactly 50 samples.
         dt = stride_s / 100.0
         dhip = np.gradient(hip, dt, edge_order=2)[:100]
