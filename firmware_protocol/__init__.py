@@ -1,1 +1,1 @@
-"""Pi <-> STM32 wire protocol for the Movex hip exoskeleton (CAN and UART), with a simulated STM32."""
+"""Pi <-> STM32 wire protocol for the Movex hip exoskeleton (CAN and UART), with a simulated MCU."""

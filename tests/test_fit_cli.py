@@ -1,10 +1,10 @@
 import json
 
 import pytest
-from tests.test_fit_data import write_csv
 
 from movexd.controller import load_controller
 from movexd.tools.fit.cli import main
+from tests.test_fit_data import write_csv
 
 
 @pytest.fixture

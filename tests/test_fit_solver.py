@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
-from tests.test_fit_data import shared_data, write_csv
 
 from movexd.controller import basis
 from movexd.tools.fit import fitting, solver
 from movexd.tools.fit.data import load_source
+from tests.test_fit_data import shared_data, write_csv
 
 needs_data = pytest.mark.skipif(shared_data() is None, reason="shared data not found: "
                                 "../shared/data beside the repo, or MOVEX_SHARED_DATA")

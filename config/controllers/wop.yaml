@@ -14,22 +14,21 @@ terms:
   c_lin: 0.0
   c_sq: 0.0
   c_cub: 0.0
-  c_cross: 0.0
+  c_cross: 0.01520641790016047
   c_mix: 0.0
   c_sin: 0.0
-  c_sindiff: 0.32361554036779017
-  g_lin: 0.0
+  c_sindiff: 0.33638820126537367
+  g_lin: -0.012301197405897565
   g_sq: 0.0
-  g_cub: -0.1298779553495461
+  g_cub: -0.10740528183574105
   g_sin: 0.0
-  g_mix: -0.17886193987641258
+  g_mix: 0.0
   d_visc: 0.0
-  l_db: -0.06663750698056353
 provenance:
   tool: movex-fit 0.1.0
-  created: '2026-12-14T11:08:08+00:00'
+  created: '2026-12-14T11:11:42+00:00'
   command: movex-fit fit --data bovi2011:<bovi2011> --mode wop --out wop.yaml --holdout group --lam cv
-    --solver fista
+    --solver fista --basis base
   data:
   - source: bovi2011:bovi2011
     kind: bovi2011
@@ -52,7 +51,7 @@ provenance:
     formula: 'w_jk = m_jk / (sum(m) 2N mean(Y_jk^2)); per-family: m = 1 / (tasks of that family for the
       subject); SA/SD x stairs_weight'
   basis:
-    set: extended
+    set: base
     terms:
     - c_lin
     - c_sq
@@ -67,7 +66,6 @@ provenance:
     - g_sin
     - g_mix
     - d_visc
-    - l_db
     extended_only:
     - l_db
   lam: 0.1
@@ -86,17 +84,16 @@ provenance:
     g_sin: 1.8882768369627951
     g_mix: 0.23411028249261748
     d_visc: 5.435451215999215
-    l_db: 5.435451215999217
   solver:
     name: fista
-    iterations: 148
-    objective: 0.5271103720824394
+    iterations: 161
+    objective: 0.6485392559371086
     kkt_residual: 1.3877787807814457e-16
     rows: 3602
     cycles: 18
   nonzero_terms: 4
-  fit_seconds: 0.012
-  cv_seconds: 31.991
+  fit_seconds: 0.017
+  cv_seconds: 10.884
   cv:
     holdout: group
     folds:
@@ -104,64 +101,63 @@ provenance:
     - Young
     per_task:
       SA:
-        sim_mean: 68.37015110511724
-        sim_sd: 1.9919096820627566
-        vaf_mean: 64.23234630602461
-        vaf_sd: 16.182847272070315
+        sim_mean: 66.09635453122254
+        sim_sd: 5.813085186164778
+        vaf_mean: 62.110928714445386
+        vaf_sd: 3.191416614191229
         n_folds: 2
       SD:
-        sim_mean: 42.60924168006155
-        sim_sd: 1.80888649754487
-        vaf_mean: 37.92592721513249
-        vaf_sd: 26.794738592430406
+        sim_mean: 14.518752092461096
+        sim_sd: 4.245708659173597
+        vaf_mean: 1.563235175415227
+        vaf_sd: 22.29781773781173
         n_folds: 2
       HEEL:
-        sim_mean: 81.37604045913139
-        sim_sd: 0.9234695408284779
-        vaf_mean: 67.28497323468818
-        vaf_sd: 7.275558323328247
+        sim_mean: 69.91811021091254
+        sim_sd: 16.870888436937353
+        vaf_mean: 49.056436390882986
+        vaf_sd: 5.762121621257426
         n_folds: 2
       LG-L:
-        sim_mean: 76.48697380005532
-        sim_sd: 22.77037289972263
-        vaf_mean: 61.48432618136119
-        vaf_sd: 29.80999035167796
+        sim_mean: 87.69842110565519
+        sim_sd: 2.596740629629844
+        vaf_mean: 67.85347847555217
+        vaf_sd: 10.417306424130437
         n_folds: 2
       LG-M:
-        sim_mean: 84.64105276348715
-        sim_sd: 13.96503896778152
-        vaf_mean: 73.39509896419735
-        vaf_sd: 20.039011052161253
+        sim_mean: 87.98594474687503
+        sim_sd: 2.3410033615707597
+        vaf_mean: 69.03534553463066
+        vaf_sd: 5.593182812870294
         n_folds: 2
       LG-N:
-        sim_mean: 82.78056629286021
-        sim_sd: 15.067601577690468
-        vaf_mean: 73.85714716642882
-        vaf_sd: 16.966672966390668
+        sim_mean: 85.23342253113111
+        sim_sd: 0.605450782507185
+        vaf_mean: 70.51640896402887
+        vaf_sd: 2.2771926849195636
         n_folds: 2
       LG-S:
-        sim_mean: 82.15748449106525
-        sim_sd: 13.195364677622162
-        vaf_mean: 74.44407990192789
-        vaf_sd: 15.963036740445224
+        sim_mean: 84.23550360125861
+        sim_sd: 0.19805722754981267
+        vaf_mean: 70.2037809218634
+        vaf_sd: 2.2393321572030427
         n_folds: 2
       TOE:
-        sim_mean: 85.18228464107354
-        sim_sd: 13.09100024684092
-        vaf_mean: 70.5758058003085
-        vaf_sd: 19.157105267733208
+        sim_mean: 87.77201425627084
+        sim_sd: 4.880194989975948
+        vaf_mean: 65.62778720225229
+        vaf_sd: 4.942259111526443
         n_folds: 2
       LG-XS:
-        sim_mean: 80.76842216339766
-        sim_sd: 11.409804757849875
-        vaf_mean: 76.39674659446338
-        vaf_sd: 4.13288235593835
+        sim_mean: 76.09435858145491
+        sim_sd: 0.31188584334851965
+        vaf_mean: 63.594879535923276
+        vaf_sd: 14.646851844895693
         n_folds: 2
   selection:
     rule: 'score = mean over target families LG/SA/SD of held-out VAF; per basis set, best (weighting,
       stairs weight, training families) by mean score, then the Lambda with the best mean score (only
-      2 folds: the 1-SE rule needs >= 5); a larger basis set replaces base only if its per-fold score
-      gain over the base winner has mean > SE'
+      2 folds: the 1-SE rule needs >= 5)'
     lam_grid:
     - 0.0001
     - 0.00031622776601683794
@@ -172,7 +168,7 @@ provenance:
     - 0.1
     - 0.31622776601683794
     - 1.0
-    fits: 288
+    fits: 144
     table:
     - basis: base
       weighting: per-cycle
@@ -1001,832 +997,4 @@ provenance:
       score_se: 5.56215698495188
       score_folds:
       - 9.046331727349486
-      - 20.170645697253246
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0001
-      score_mean: 43.341338163144385
-      score_se: 0.08874335717224112
-      score_folds:
-      - 43.252594805972144
-      - 43.43008152031663
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.00031622776601683794
-      score_mean: 44.959327627774094
-      score_se: 0.14403539787028305
-      score_folds:
-      - 44.81529222990381
-      - 45.10336302564438
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.001
-      score_mean: 48.62416740474242
-      score_se: 0.3183206520793149
-      score_folds:
-      - 48.94248805682174
-      - 48.30584675266311
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0031622776601683794
-      score_mean: 49.82548277491766
-      score_se: 3.0313675619230938
-      score_folds:
-      - 52.85685033684075
-      - 46.79411521299456
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.01
-      score_mean: 49.64513798530257
-      score_se: 3.64146905865519
-      score_folds:
-      - 53.28660704395776
-      - 46.00366892664738
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.03162277660168379
-      score_mean: 50.923129744137796
-      score_se: 3.895480682889243
-      score_folds:
-      - 54.81861042702704
-      - 47.02764906124855
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.1
-      score_mean: 53.85340265159977
-      score_se: 6.043543281989258
-      score_folds:
-      - 59.89694593358903
-      - 47.809859369610514
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.31622776601683794
-      score_mean: 48.99729843919444
-      score_se: 7.990349985885746
-      score_folds:
-      - 56.98764842508019
-      - 41.006948453308695
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 1.0
-      score_mean: 26.07474010662272
-      score_se: 1.6525610437330212
-      score_folds:
-      - 24.4221790628897
-      - 27.727301150355743
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.0001
-      score_mean: 44.19057624885626
-      score_se: 5.99711012863893
-      score_folds:
-      - 50.18768637749519
-      - 38.19346612021733
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.00031622776601683794
-      score_mean: 45.40168207961361
-      score_se: 5.91196375400494
-      score_folds:
-      - 51.313645833618544
-      - 39.48971832560866
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.001
-      score_mean: 47.77234483665961
-      score_se: 6.234834128077442
-      score_folds:
-      - 54.00717896473706
-      - 41.537510708582175
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.0031622776601683794
-      score_mean: 48.10374805701026
-      score_se: 7.772507372944076
-      score_folds:
-      - 55.876255429954334
-      - 40.33124068406618
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.01
-      score_mean: 48.8714349349113
-      score_se: 8.263420411838538
-      score_folds:
-      - 57.13485534674984
-      - 40.60801452307276
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.03162277660168379
-      score_mean: 50.39107518813538
-      score_se: 7.195956094126927
-      score_folds:
-      - 57.58703128226231
-      - 43.195119094008454
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.1
-      score_mean: 53.19304361408
-      score_se: 8.222782546313645
-      score_folds:
-      - 61.41582616039364
-      - 44.97026106776635
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.31622776601683794
-      score_mean: 48.94400564844917
-      score_se: 8.90263047165446
-      score_folds:
-      - 57.84663612010363
-      - 40.04137517679471
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 1.0
-      train_families: all
-      lam: 1.0
-      score_mean: 28.023858240348062
-      score_se: 2.0720496364787233
-      score_folds:
-      - 25.95180860386934
-      - 30.095907876826786
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0001
-      score_mean: 44.43983992828056
-      score_se: 0.1676598385072445
-      score_folds:
-      - 44.60749976678781
-      - 44.27218008977332
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.00031622776601683794
-      score_mean: 46.22815441104298
-      score_se: 0.06602381522507628
-      score_folds:
-      - 46.16213059581791
-      - 46.29417822626806
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.001
-      score_mean: 50.35383771102829
-      score_se: 0.016868063737966562
-      score_folds:
-      - 50.336969647290324
-      - 50.37070577476626
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0031622776601683794
-      score_mean: 52.23988186759866
-      score_se: 2.242443070438881
-      score_folds:
-      - 54.48232493803754
-      - 49.99743879715978
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.01
-      score_mean: 51.62203249918835
-      score_se: 2.0386329453410497
-      score_folds:
-      - 53.6606654445294
-      - 49.5833995538473
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.03162277660168379
-      score_mean: 53.42889365685565
-      score_se: 1.5937759651025585
-      score_folds:
-      - 55.02266962195821
-      - 51.83511769175309
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.1
-      score_mean: 56.471164346129314
-      score_se: 2.569273624470185
-      score_folds:
-      - 59.0404379705995
-      - 53.90189072165913
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.31622776601683794
-      score_mean: 49.903151827501695
-      score_se: 6.007975678622514
-      score_folds:
-      - 55.91112750612421
-      - 43.89517614887918
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 1.0
-      score_mean: 20.76522528555112
-      score_se: 2.5181841337183926
-      score_folds:
-      - 18.24704115183273
-      - 23.283409419269514
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.0001
-      score_mean: 44.41624909606518
-      score_se: 4.771823063358567
-      score_folds:
-      - 49.18807215942375
-      - 39.64442603270661
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.00031622776601683794
-      score_mean: 45.93331691475607
-      score_se: 4.4519879038209496
-      score_folds:
-      - 50.38530481857702
-      - 41.48132901093512
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.001
-      score_mean: 49.3519893938809
-      score_se: 4.497483759214983
-      score_folds:
-      - 53.84947315309588
-      - 44.85450563466591
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.0031622776601683794
-      score_mean: 49.501804383425494
-      score_se: 5.607455266737542
-      score_folds:
-      - 55.10925965016304
-      - 43.894349116687955
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.01
-      score_mean: 51.12395292272569
-      score_se: 5.25703961561425
-      score_folds:
-      - 56.38099253833994
-      - 45.86691330711144
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.03162277660168379
-      score_mean: 52.76980591552929
-      score_se: 4.1523724374280695
-      score_folds:
-      - 56.92217835295736
-      - 48.61743347810122
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.1
-      score_mean: 56.02345992370883
-      score_se: 3.982137946461247
-      score_folds:
-      - 60.00559787017007
-      - 52.04132197724758
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.31622776601683794
-      score_mean: 50.638745507025234
-      score_se: 6.713353880485549
-      score_folds:
-      - 57.35209938751078
-      - 43.925391626539685
-    - basis: extended
-      weighting: per-cycle
-      stairs_weight: 2.0
-      train_families: all
-      lam: 1.0
-      score_mean: 23.049961871984085
-      score_se: 2.6339340043250417
-      score_folds:
-      - 20.416027867659043
-      - 25.683895876309126
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0001
-      score_mean: 46.07747949606069
-      score_se: 0.11222157169414258
-      score_folds:
-      - 46.18970106775483
-      - 45.96525792436655
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.00031622776601683794
-      score_mean: 48.029029486835014
-      score_se: 0.5212352725343941
-      score_folds:
-      - 47.507794214300624
-      - 48.55026475936941
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.001
-      score_mean: 52.60284458915203
-      score_se: 0.7507556488665728
-      score_folds:
-      - 51.852088940285455
-      - 53.3536002380186
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0031622776601683794
-      score_mean: 53.411908814075005
-      score_se: 0.17676904940260127
-      score_folds:
-      - 53.235139764672404
-      - 53.588677863477606
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.01
-      score_mean: 53.44698925249859
-      score_se: 1.7242128441932323
-      score_folds:
-      - 51.72277640830536
-      - 55.17120209669182
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.03162277660168379
-      score_mean: 56.03768171762142
-      score_se: 3.218638609944307
-      score_folds:
-      - 52.81904310767711
-      - 59.256320327565724
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.1
-      score_mean: 57.28518031063476
-      score_se: 2.162777391721253
-      score_folds:
-      - 55.1224029189135
-      - 59.44795770235601
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.31622776601683794
-      score_mean: 49.27577645757712
-      score_se: 2.8946373638786547
-      score_folds:
-      - 52.17041382145578
-      - 46.38113909369847
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 1.0
-      score_mean: 13.002945671955
-      score_se: 5.121419839481113
-      score_folds:
-      - 7.881525832473888
-      - 18.124365511436114
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.0001
-      score_mean: 41.389489062270016
-      score_se: 10.81872165361686
-      score_folds:
-      - 52.20821071588688
-      - 30.570767408653154
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.00031622776601683794
-      score_mean: 43.23952500501257
-      score_se: 10.15504991856945
-      score_folds:
-      - 53.39457492358201
-      - 33.08447508644311
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.001
-      score_mean: 47.46720425183065
-      score_se: 8.790090510416883
-      score_folds:
-      - 56.25729476224753
-      - 38.67711374141376
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.0031622776601683794
-      score_mean: 49.00410588473097
-      score_se: 8.273981998290068
-      score_folds:
-      - 57.27808788302104
-      - 40.7301238864409
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.01
-      score_mean: 50.5084434811928
-      score_se: 7.172688363941563
-      score_folds:
-      - 57.68113184513436
-      - 43.33575511725123
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.03162277660168379
-      score_mean: 53.30901606332051
-      score_se: 3.9427722516752755
-      score_folds:
-      - 57.25178831499579
-      - 49.36624381164524
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.1
-      score_mean: 56.91802047807569
-      score_se: 2.349356832131963
-      score_folds:
-      - 59.26737731020766
-      - 54.56866364594373
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 0.31622776601683794
-      score_mean: 51.97529483195086
-      score_se: 5.786552595126149
-      score_folds:
-      - 57.76184742707701
-      - 46.18874223682471
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 1.0
-      train_families: all
-      lam: 1.0
-      score_mean: 21.429443446835265
-      score_se: 3.4356541696042817
-      score_folds:
-      - 17.99378927723098
-      - 24.865097616439545
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0001
-      score_mean: 47.25401213574868
-      score_se: 0.2620018055202813
-      score_folds:
-      - 46.9920103302284
-      - 47.516013941268966
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.00031622776601683794
-      score_mean: 49.35143244657324
-      score_se: 1.098819087357146
-      score_folds:
-      - 48.2526133592161
-      - 50.45025153393039
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.001
-      score_mean: 53.21997538060309
-      score_se: 1.4031950628705196
-      score_folds:
-      - 51.81678031773257
-      - 54.62317044347361
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.0031622776601683794
-      score_mean: 52.87898785047632
-      score_se: 2.2032171835554486
-      score_folds:
-      - 50.67577066692087
-      - 55.082205034031766
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.01
-      score_mean: 53.678199231611686
-      score_se: 4.911684372123336
-      score_folds:
-      - 48.766514859488346
-      - 58.58988360373502
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.03162277660168379
-      score_mean: 56.26865870166249
-      score_se: 6.7164629848352675
-      score_folds:
-      - 49.55219571682722
-      - 62.985121686497756
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.1
-      score_mean: 56.3245824748317
-      score_se: 5.221946073864569
-      score_folds:
-      - 51.102636400967135
-      - 61.54652854869627
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 0.31622776601683794
-      score_mean: 47.92735155268059
-      score_se: 0.4099846319905076
-      score_folds:
-      - 48.3373361846711
-      - 47.51736692069009
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families:
-      - LG
-      - SA
-      - SD
-      lam: 1.0
-      score_mean: 8.609531357842709
-      score_se: 6.990738078834558
-      score_folds:
-      - 1.6187932790081512
-      - 15.600269436677266
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.0001
-      score_mean: 41.89716358900701
-      score_se: 8.09035620077385
-      score_folds:
-      - 49.98751978978086
-      - 33.80680738823316
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.00031622776601683794
-      score_mean: 44.33168443592763
-      score_se: 7.045122167284485
-      score_folds:
-      - 51.37680660321212
-      - 37.286562268643145
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.001
-      score_mean: 49.42454386252342
-      score_se: 5.274478803160664
-      score_folds:
-      - 54.69902266568409
-      - 44.15006505936276
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.0031622776601683794
-      score_mean: 50.39903657953108
-      score_se: 3.446886718698721
-      score_folds:
-      - 53.8459232982298
-      - 46.95214986083236
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.01
-      score_mean: 52.48062978222693
-      score_se: 1.8365528010000247
-      score_folds:
-      - 54.31718258322695
-      - 50.6440769812269
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.03162277660168379
-      score_mean: 55.89124922065669
-      score_se: 1.285008427568453
-      score_folds:
-      - 54.60624079308824
-      - 57.176257648225146
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.1
-      score_mean: 58.02458442761094
-      score_se: 1.5958050356509543
-      score_folds:
-      - 56.428779391959985
-      - 59.620389463261894
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 0.31622776601683794
-      score_mean: 51.04847775149979
-      score_se: 3.1896933092125574
-      score_folds:
-      - 54.23817106071235
-      - 47.85878444228723
-    - basis: extended
-      weighting: per-family
-      stairs_weight: 2.0
-      train_families: all
-      lam: 1.0
-      score_mean: 15.337725065424717
-      score_se: 4.83292063182853
-      score_folds:
-      - 10.504804433596187
       - 20.170645697253246

@@ -77,7 +77,9 @@ class FourierGait:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.stride_s) and self.stride_s > 0):
-            raise ValueError(f"stride_s must be a positive number of seconds, got {self.stride_s!r}")
+            raise ValueError(
+                f"stride_s must be a positive number of seconds, got {self.stride_s!r}"
+            )
 
     def sample(self, t_s: float) -> GaitSample:
         x = t_s / self.stride_s
