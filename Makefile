@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv test lint clean install
+.PHONY: venv test lint clean install demo bench
 
 venv: $(STAMP)
 
@@ -16,6 +16,22 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The daemon on the simulated exoskeleton (no hardware): PHI at the sim config's LOA (35 %).
+demo: $(STAMP)
+	$(PY) -m movexd.cli --sim --duration 30 --sim-mode phi
+
+# Timing of the whole pipeline and of the references (opensourceleg, asyncio.sleep, cyclictest);
+# prints a table and writes bench/results.json. Takes ~2 min.
+BENCH_S ?= 20
+bench: $(STAMP)
+	@command -v cyclictest >/dev/null || { echo "installing rt-tests for cyclictest"; \
+	  (apt-get install -y -qq rt-tests >/dev/null 2>&1 || \
+	   (apt-get update -qq && apt-get install -y -qq rt-tests >/dev/null 2>&1)) || \
+	  echo "cyclictest is missing and could not be installed: its row will say so"; }
+	@test -x .venv/osl/bin/python || $(PY) tools/bench/run.py --setup-osl || \
+	  echo "opensourceleg could not be installed: its row will say so"
+	$(PY) tools/bench/run.py --seconds $(BENCH_S)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check movexd firmware_protocol tools tests

@@ -20,10 +20,10 @@ imu:
   port: /dev/movex-imu       # named by the shipped udev rule
   baud: 921600               # 9600 | 19200 | 115200 | 230400 | 460800 | 921600 (sensor default 115200)
   rate_hz: 500               # 50..500 (the filter's base rate is 500 Hz)
-  mounting:
-    sagittal_axis: y         # x|y|z|-x|-y|-z: sensor axis along the right thigh's mediolateral
-                             # axis, signed so a positive rate about it is flexion
-    pitch_offset_rad: 0.0    # -pi..pi, added to the sensor pitch to give phi (movexctl calibrate)
+  mounting:                  # signed sensor axes (+x|-x|+y|-y|+z|-z) seen with the subject upright;
+    forward: +x              #   must be right-handed (forward x right = distal). `movexctl
+    right: +y                #   calibrate` refines this with the subject standing still and
+    distal: +z               #   stores the result in calibration.file
   stale_ms: 10.0             # 1..100: an IMU sample older than this is a fault in mode phi
 
 loop:
@@ -74,3 +74,6 @@ telemetry:
 
 log:
   level: info                # debug | info | warning | error
+
+calibration:
+  file: /var/lib/movexd/calibration.json   # written by `movexctl calibrate`; read at start

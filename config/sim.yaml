@@ -8,14 +8,14 @@ link:
     interface: virtual       # python-can's in-process bus; the simulated STM32 listens on it
     channel: movex-sim
     bitrate: 1000000
-  command_timeout_ms: 20
+  command_timeout_ms: 50         # this shared VM stalls ~21 ms at times; the Pi keeps 20
 
 imu:
   enabled: true
-  port: sim                  # the simulated IMU is in-process; the port is not opened
+  port: sim                  # `movexd --sim` serves a simulated IMU on a pty and opens that
   baud: 921600
   rate_hz: 500
-  stale_ms: 10.0
+  stale_ms: 30.0             # the in-process simulators share 2 busy vCPUs; the Pi keeps 10
 
 loop:
   rate_hz: 500
@@ -28,6 +28,7 @@ limits:
   torque_limit_nm: 10.0
   slew_nm_per_s: 200.0
   loa_max_percent: 60
+  stale_joint_ms: 30.0       # see imu.stale_ms: sim threads can lag on a loaded VM
 
 ramps:
   loa_rate_percent_per_s: 20
@@ -54,3 +55,6 @@ telemetry:
 
 log:
   level: info
+
+calibration:
+  file: ../.run/calibration.json

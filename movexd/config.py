@@ -21,6 +21,8 @@ from typing import Any
 
 import yaml
 
+from .imu.attitude import CalibrationError, MountingCalibration
+
 # The Movex actuator's continuous torque rating (N·m). A hard ceiling: configuration may only go
 # lower. The STM32 enforces its own compiled ceiling too; this is the Pi's copy.
 ACTUATOR_TORQUE_RATING_NM = 12.8
@@ -32,7 +34,7 @@ MODES = ("off", "zero", "wop", "phi")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 LINK_KINDS = ("can", "uart")
 CAN_INTERFACES = ("socketcan", "virtual", "slcan")
-IMU_AXES = ("x", "y", "z", "-x", "-y", "-z")
+IMU_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 IMU_BAUDS = (9600, 19200, 115200, 230400, 460800, 921600)
 
 
@@ -83,10 +85,11 @@ class LinkConfig:
 
 @dataclass(frozen=True, slots=True)
 class ImuMountingConfig:
-    # Sensor axis that points along the right thigh's mediolateral axis, signed so that a
-    # positive rate about it is thigh flexion.
-    sagittal_axis: str = "y"
-    pitch_offset_rad: float = 0.0  # added to the sensor pitch to give phi (set by calibration)
+    # Which signed sensor axis points forward (anterior), to the subject's right, and distally
+    # (down the thigh) when the subject stands upright. A standing calibration refines it.
+    forward: str = "+x"
+    right: str = "+y"
+    distal: str = "+z"
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,6 +167,13 @@ class TelemetryConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class CalibrationConfig:
+    # Where `movexctl calibrate` keeps the standing calibration (IMU mounting, encoder zeros),
+    # so that a restarted daemon uses it.
+    file: Path = Path("/var/lib/movexd/calibration.json")
+
+
+@dataclass(frozen=True, slots=True)
 class LogConfig:
     level: str = "info"
 
@@ -181,6 +191,7 @@ class Config:
     control: ControlConfig = field(default_factory=ControlConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     source: Path | None = None  # the file it came from, if any
 
 
@@ -316,7 +327,7 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     if not isinstance(data, Mapping):
         raise ConfigError(source, [ConfigIssue("<top level>", data, "a mapping of sections")])
     sections = ("link", "imu", "loop", "estimation", "limits", "ramps", "subject", "controllers",
-                "control", "telemetry", "log")
+                "control", "telemetry", "log", "calibration")
     r.unknown(data, "", sections)
 
     # link
@@ -341,17 +352,22 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
 
     # imu
     d = r.section(data, "imu", "", ("enabled", "port", "baud", "rate_hz", "mounting", "stale_ms"))
-    dm = r.section(d, "mounting", "imu.", ("sagittal_axis", "pitch_offset_rad"))
+    dm = r.section(d, "mounting", "imu.", ("forward", "right", "distal"))
+    axes = {k: r.string(dm, k, "imu.mounting.", dflt, IMU_AXES)
+            for k, dflt in (("forward", "+x"), ("right", "+y"), ("distal", "+z"))}
+    if len({a[1] for a in axes.values()}) == 3:
+        try:
+            MountingCalibration.from_axes(axes["forward"], axes["right"], axes["distal"])
+        except CalibrationError:
+            r.bad("imu.mounting", axes, "a right-handed set: forward x right = distal")
+    else:
+        r.bad("imu.mounting", axes, "three different sensor axes for forward, right, distal")
     imu = ImuConfig(
         enabled=r.boolean(d, "enabled", "imu.", True),
         port=r.string(d, "port", "imu.", "/dev/movex-imu"),
         baud=r.choice_int(d, "baud", "imu.", 921600, IMU_BAUDS),
         rate_hz=int(r.number(d, "rate_hz", "imu.", 500, 50, 500, integer=True, unit="Hz")),
-        mounting=ImuMountingConfig(
-            sagittal_axis=r.string(dm, "sagittal_axis", "imu.mounting.", "y", IMU_AXES),
-            pitch_offset_rad=r.number(dm, "pitch_offset_rad", "imu.mounting.", 0.0,
-                                      -math.pi, math.pi, unit="rad"),
-        ),
+        mounting=ImuMountingConfig(**axes),
         stale_ms=r.number(d, "stale_ms", "imu.", 10.0, 1.0, 100.0, unit="ms"),
     )
 
@@ -450,11 +466,15 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     d = r.section(data, "log", "", ("level",))
     log = LogConfig(level=r.string(d, "level", "log.", "info", LOG_LEVELS))
 
+    d = r.section(data, "calibration", "", ("file",))
+    calibration = CalibrationConfig(
+        file=r.path(d, "file", "calibration.", Path("/var/lib/movexd/calibration.json"), base_dir))
+
     if r.errors:
         raise ConfigError(source, r.errors)
     return Config(link=link, imu=imu, loop=loop, estimation=estimation, limits=limits,
                   ramps=ramps, subject=subject, controllers=controllers, control=control,
-                  telemetry=telemetry, log=log,
+                  telemetry=telemetry, log=log, calibration=calibration,
                   source=Path(source) if source != "<config>" else None)
 
 

@@ -72,6 +72,14 @@ def _since(value: Any) -> int:
     return value
 
 
+def _injection(value: Any) -> str:
+    # The daemon checks the kind against its simulators; here only the shape is bounded.
+    if not isinstance(value, str) or not 0 < len(value) <= 64 or not value.isprintable():
+        raise SchemaError("invalid_argument",
+                          "kind must be a short text such as 'encoder-stop' or 'imu-stop'")
+    return value
+
+
 @dataclass(frozen=True)
 class ArgSpec:
     check: Callable[[Any], Any]
@@ -90,6 +98,8 @@ OPS: dict[str, dict[str, ArgSpec]] = {
     "calibrate": {},
     "telemetry": {"max": ArgSpec(_count, required=False),
                   "since_ns": ArgSpec(_since, required=False)},
+    # fault injection into the simulators; refused unless the daemon runs with --sim
+    "sim_inject": {"kind": ArgSpec(_injection)},
 }
 
 

@@ -27,8 +27,7 @@ REPO = HERE.parents[1]
 REFS = HERE / "refs.py"
 OSL_VENV = REPO / ".venv" / "osl"
 
-DEFAULT_RUNS = ("tick-500", "tick-1000", "tick-thread-500", "tick-thread-1000", "asyncio-500",
-                "osl-500", "cyclictest-500", "cyclictest-1000")
+DEFAULT_RUNS = ("movexd-500", "movexd-1000", "osl-500", "asyncio-500", "cyclictest-500")
 
 
 def split_name(run: str) -> tuple[str, float]:
@@ -76,8 +75,105 @@ def machine_info() -> dict:
     return info
 
 
+def _start_sim(args: list[str]) -> tuple[subprocess.Popen, str]:
+    p = subprocess.Popen([sys.executable, "-m", "movexd.simcli", *args], stdout=subprocess.PIPE,
+                         stdin=subprocess.PIPE, text=True)
+    assert p.stdout is not None
+    return p, p.stdout.readline().strip()
+
+
+def run_movexd(run: str, rate: float, seconds: float) -> dict:
+    """The whole daemon in PHI at the sim config's LOA, telemetry on, as deployed: the simulated
+    STM32 on a UART pty and the simulated IMU on another, each in its own process, one gait."""
+    import tempfile
+
+    import yaml
+
+    sys.path.insert(0, str(HERE))
+    from refs import summary  # noqa: E402 - the same percentile code as the references
+
+    from movexd.control.client import ControlClient
+
+    base = yaml.safe_load((REPO / "config" / "sim.yaml").read_text())
+    base["loop"]["rate_hz"] = int(rate)
+    t0_ns = time.monotonic_ns()
+    mcu, mcu_port = _start_sim(["stm32", "--uart", "pty", "--gait-t0-ns", str(t0_ns),
+                                "--cmd-timeout-ms", "50"])
+    imu, imu_port = _start_sim(["imu", "--baud", str(base["imu"]["baud"]),
+                                "--epoch-ns", str(t0_ns)])
+    try:
+        with tempfile.TemporaryDirectory(prefix="movexd-bench-") as tmp:
+            t = Path(tmp)
+            base["link"] = {"kind": "uart", "uart": {"port": mcu_port, "baud": 1000000},
+                            "command_timeout_ms": 50}
+            base["imu"]["port"] = imu_port
+            base["controllers"] = {k: str(REPO / "config" / "controllers" / f"{k}.yaml")
+                                   for k in ("wop", "phi")}
+            base["control"]["socket"] = str(t / "control.sock")
+            base["telemetry"]["dir"] = str(t / "telemetry")
+            base["calibration"] = {"file": str(t / "calibration.json")}
+            cfg = t / "movexd.yaml"
+            cfg.write_text(yaml.safe_dump(base))
+            out = t / "bench.json"
+            cmd = [sys.executable, "-m", "movexd.cli", "--config", str(cfg), "--duration",
+                   f"{seconds + 3:g}", "--bench-json", str(out),
+                   *os.environ.get("MOVEX_BENCH_DAEMON_ARGS", "").split()]
+            t_start = time.monotonic()
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                 text=True)
+            sock = t / "control.sock"
+            while not sock.exists() and p.poll() is None and time.monotonic() - t_start < 10:
+                time.sleep(0.01)
+            try:
+                with ControlClient(str(sock)) as c:
+                    c.call("mode", mode="zero")
+                    c.call("mode", mode="phi")
+            except Exception as e:  # noqa: BLE001 - reported in the row
+                p.kill()
+                return {"name": run, "rate_hz": rate, "seconds": seconds,
+                        "error": f"could not enter PHI: {e}"}
+            log, _ = p.communicate(timeout=seconds + 60)
+            if p.returncode != 0 or not out.exists():
+                tail = (log.strip().splitlines() or ["?"])[-1]
+                return {"name": run, "rate_hz": rate, "seconds": seconds, "error": tail}
+            d = json.loads(out.read_text())
+    finally:
+        for q in (mcu, imu):
+            q.terminate()
+            q.wait(5)
+    ready_ms = None
+    faults = None
+    for line in log.splitlines():
+        if "event='ready'" in line and "startup_ms=" in line:
+            ready_ms = float(line.split("startup_ms=")[1].split()[0])
+        if "event='stopped'" in line and "faults=" in line:
+            faults = line.split("faults=")[1].split("]")[0] + "]"
+    # the steady part: skip the first 2 s (arming, cross-fade into PHI)
+    period = d["period_ns"]
+    skip = int(2e9 / period)
+    wake, dl = d["wake_ns"][skip:], d["deadline_ns"][skip:]
+    cost = [c / 1e3 for c in d["cost_ns"][skip:]]
+    lat = [x / 1e3 for x in d["latency_ns"][skip:] if x >= 0]
+    periods = [wake[i] - wake[i - 1] for i in range(1, len(wake))]
+    span = (wake[-1] - wake[0]) / 1e9
+    return {
+        "name": run, "rate_hz": rate, "seconds": round(span, 2),
+        "achieved_hz": round((len(wake) - 1) / span, 2),
+        "late_periods": sum(1 for x in periods if x > 1.5 * period),
+        "period_error_us": summary([abs(x - period) / 1e3 for x in periods]),
+        "lateness_us": summary([(w - x) / 1e3 for w, x in zip(wake, dl, strict=True)]),
+        "tick_cost_us": summary(cost, ("p50", "p99")),
+        "latency_us": summary(lat, ("p50", "p99")),
+        "cpu_percent": round(100.0 * d["cpu_s"] / d["seconds"], 2),
+        "rss_mb": round(d["rss_mb"], 1),
+        "ready_ms": ready_ms, "faults": faults, "samples": len(wake),
+    }
+
+
 def run_one(run: str, seconds: float) -> dict:
     ref, rate = split_name(run)
+    if ref == "movexd":
+        return run_movexd(run, rate, seconds)
     exe = osl_python() if ref == "osl" else sys.executable
     cmd = [exe, str(REFS), ref, "--rate", f"{rate:g}", "--seconds", f"{seconds:g}"]
     try:
@@ -153,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="per run (default 20)")
     ap.add_argument("--only", default=",".join(DEFAULT_RUNS),
-                    help="comma-separated runs, REFERENCE-RATE with REFERENCE one of tick, "
-                         "tick-thread, asyncio, osl, cyclictest (default: %(default)s)")
+                    help="comma-separated runs, REFERENCE-RATE with REFERENCE one of movexd, "
+                         "tick, tick-thread, asyncio, osl, cyclictest (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results.json")
     ap.add_argument("--setup-osl", action="store_true",
                     help="create .venv/osl and install opensourceleg into it, then exit")

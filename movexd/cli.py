@@ -1,0 +1,136 @@
+"""`movexd`: start the control daemon (on hardware, or on the simulators with --sim)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import json
+import math
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .config import DEFAULT_CONFIG_PATH, Config, ConfigError, check_config_main, load_config
+
+EXIT_CONFIG = 2
+EXIT_STARTUP = 3
+
+_REPO_CONFIG = Path(__file__).resolve().parent.parent / "config"
+
+
+def default_sim_config() -> Path:
+    for p in (_REPO_CONFIG / "sim.yaml", Path("/etc/movexd/sim.yaml")):
+        if p.is_file():
+            return p
+    return _REPO_CONFIG / "sim.yaml"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="movexd",
+        description="Movex hip exoskeleton control daemon. `movexd check-config PATH` "
+                    "validates a configuration without starting.")
+    p.add_argument("--config", type=Path, default=None,
+                   help=f"configuration file (default {DEFAULT_CONFIG_PATH}; with --sim the "
+                        "shipped config/sim.yaml)")
+    p.add_argument("--sim", action="store_true",
+                   help="run against the simulated STM32 (virtual CAN, in-process) and the "
+                        "simulated IMU, sharing one gait; no hardware")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (fade out, disarm, exit 0)")
+    p.add_argument("--socket", type=Path, default=None,
+                   help="control socket path (overrides control.socket)")
+    p.add_argument("--telemetry-dir", type=Path, default=None,
+                   help="telemetry directory (overrides telemetry.dir)")
+    p.add_argument("--no-telemetry", action="store_true", help="record no telemetry")
+    p.add_argument("--status-interval", type=float, default=None, metavar="S",
+                   help="print a status line every S seconds (default 1 with --sim, else off)")
+    p.add_argument("--sim-mode", choices=("off", "zero", "wop", "phi"), default="off",
+                   help="with --sim: arm and enter this mode once up (the demo uses phi)")
+    p.add_argument("--sim-inject", action="append", default=[], metavar="KIND[=ARG]@S",
+                   help="with --sim: inject a simulator fault S seconds after start "
+                        "(STM32 kinds as in `movex-sim stm32 --help`; imu-stop, imu-resume, "
+                        "imu-nan, imu-invalid, imu-corrupt)")
+    p.add_argument("--bench-json", type=Path, default=None,
+                   help=argparse.SUPPRESS)  # per-tick timings for `make bench`
+    p.add_argument("--version", action="version", version=f"movexd {__version__}")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "check-config":
+        cp = argparse.ArgumentParser(prog="movexd check-config",
+                                     description="Validate a configuration file; exit 0 if "
+                                                 "valid, 1 with every problem listed if not.")
+        cp.add_argument("path", type=Path)
+        a = cp.parse_args(argv[1:])
+        rc = check_config_main(a.path)
+        if rc == 0:
+            rc = _check_controllers(a.path)
+        return rc
+    args = build_parser().parse_args(argv)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"movexd: --duration must be a positive number of seconds, got {args.duration}",
+              file=sys.stderr)
+        return EXIT_CONFIG
+    cfg_path = args.config or (default_sim_config() if args.sim else DEFAULT_CONFIG_PATH)
+    try:
+        cfg = load_config(cfg_path)
+    except ConfigError as e:
+        print(f"movexd: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    cfg = _override(cfg, args)
+    from .runtime import Runtime, StartupError
+
+    try:
+        rt = Runtime.build(cfg, args)
+    except StartupError as e:
+        print(f"movexd: {e}", file=sys.stderr)
+        return e.exit_code
+    return asyncio.run(rt.serve())
+
+
+def _override(cfg: Config, args: argparse.Namespace) -> Config:
+    control, telemetry = cfg.control, cfg.telemetry
+    if args.socket is not None:
+        control = dataclasses.replace(control, socket=args.socket)
+    if args.telemetry_dir is not None:
+        telemetry = dataclasses.replace(telemetry, dir=args.telemetry_dir)
+    return dataclasses.replace(cfg, control=control, telemetry=telemetry)
+
+
+def _check_controllers(path: Path) -> int:
+    from .controller import ControllerFileError, load_controller
+
+    cfg = load_config(path)
+    rc = 0
+    for name in ("wop", "phi"):
+        try:
+            spec = load_controller(getattr(cfg.controllers, name))
+            if spec.mode != name:
+                print(f"{path}: controllers.{name}: file {spec.path} is a {spec.mode} "
+                      f"controller; allowed: a {name} controller file", file=sys.stderr)
+                rc = 1
+        except ControllerFileError as e:
+            print(f"{path}: controllers.{name}: {e}", file=sys.stderr)
+            rc = 1
+    if rc == 0:
+        print(f"{path}: controllers ok")
+    return rc
+
+
+def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> None:
+    n = rec.n
+    out = {"period_ns": period_ns, "n": n,
+           "deadline_ns": list(rec.deadline[:n]), "wake_ns": list(rec.wake[:n]),
+           "cost_ns": list(rec.cost[:n]), "latency_ns": list(rec.latency[:n]), **extra}
+    path.write_text(json.dumps(out))
+
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    raise SystemExit(main())

@@ -1,0 +1,569 @@
+"""The control daemon: one fixed-rate tick from sensors to torque, and the requests around it.
+
+Threads and ownership:
+- the tick thread (``ThreadTickSource``, SCHED_FIFO when permitted) owns the safety layer, the
+  estimators and the command stream. Every change of mode, LOA, mass or calibration is posted
+  to it as a small function and applied at the start of the next tick, so nothing else mutates
+  the torque path;
+- the asyncio thread serves the control socket, talks request/reply to the MCU (non-blocking
+  futures), pings the systemd watchdog and prints status;
+- the link client, the IMU reader and the telemetry writer have their own light threads and
+  publish immutable snapshots that the tick only reads.
+
+The tick never blocks: it reads the latest joint state and IMU sample, judges their freshness
+in ticks (a VM or scheduler stall delays everyone equally, so "no new sample for N of our own
+ticks" is the honest staleness measure), evaluates the controllers the safety layer needs,
+lets the safety layer produce the command and sends it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import math
+import os
+import time
+from array import array
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from firmware_protocol import codec
+from firmware_protocol.client import HandshakeError, RequestError, Stm32Client
+from firmware_protocol.codec import Op, Param, Result, State
+
+from . import __version__
+from .config import Config
+from .controller import ControllerSpec
+from .estimation import LowPassDifferentiator
+from .imu import CalibrationError, ImuReader, ImuSample, MountingCalibration, phi_and_rate
+from .loop import DeadlineScheduler, Tick
+from .safety import (
+    FaultKind,
+    Mode,
+    Refused,
+    SafetyLayer,
+    check_encoder_jump,
+    check_imu,
+    check_joint_state,
+)
+from .telemetry.record import FIELDS
+
+# telemetry flag bits
+FLAG_SATURATED = 1
+FLAG_SLEWED = 2
+FLAG_FAULT = 4
+FLAG_IMU_VALID = 8
+FLAG_MCU_ARMED = 16
+FLAG_CROSSFADE = 32
+
+# How long after an ARM reply a STATUS may still show the MCU as IDLE (it is sent at 50 Hz).
+_STATUS_GRACE_NS = 60_000_000
+_RECENT = 2000  # telemetry samples kept for `movexctl monitor`
+
+
+@dataclass
+class Calibration:
+    """Standing calibration: encoder zeros (rad) and the refined IMU mounting."""
+
+    theta_zero_l: float = 0.0
+    theta_zero_r: float = 0.0
+    mounting: MountingCalibration = field(default_factory=MountingCalibration)
+    source: str = "configured mounting, no standing calibration"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"theta_zero_l_rad": self.theta_zero_l, "theta_zero_r_rad": self.theta_zero_r,
+                "r_thigh_from_sensor": [list(r) for r in self.mounting.r_thigh_from_sensor],
+                "source": self.source}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Calibration:
+        m = tuple(tuple(float(v) for v in row) for row in d["r_thigh_from_sensor"])
+        zl, zr = float(d["theta_zero_l_rad"]), float(d["theta_zero_r_rad"])
+        if not (math.isfinite(zl) and math.isfinite(zr) and abs(zl) < 0.5 and abs(zr) < 0.5):
+            raise CalibrationError(f"encoder zeros ({zl}, {zr}) rad not finite or beyond ±0.5")
+        return cls(zl, zr, MountingCalibration(m), str(d.get("source", "file")))  # type: ignore[arg-type]
+
+
+def load_calibration(path: Path, configured: MountingCalibration) -> tuple[Calibration, str]:
+    """The stored calibration, or the configured mounting with a note why."""
+    if not path.is_file():
+        return Calibration(mounting=configured), f"no calibration file at {path}"
+    try:
+        return Calibration.from_json(json.loads(path.read_text())), f"loaded {path}"
+    except (OSError, ValueError, KeyError, TypeError, CalibrationError) as e:
+        return Calibration(mounting=configured), f"ignored calibration file {path}: {e}"
+
+
+class BenchRecorder:
+    """Preallocated per-tick timings for `make bench` (off unless asked for)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.n = 0
+        self.deadline = array("q", bytes(8 * capacity))
+        self.wake = array("q", bytes(8 * capacity))
+        self.cost = array("q", bytes(8 * capacity))
+        self.latency = array("q", bytes(8 * capacity))  # sensor frame rx -> command sent, or -1
+
+    def add(self, deadline: int, wake: int, cost: int, latency: int) -> None:
+        i = self.n
+        if i < self.capacity:
+            self.deadline[i] = deadline
+            self.wake[i] = wake
+            self.cost[i] = cost
+            self.latency[i] = latency
+            self.n = i + 1
+
+
+class Daemon:
+    def __init__(self, cfg: Config, client: Stm32Client, controllers: dict[str, ControllerSpec],
+                 *, imu_reader: ImuReader | None = None, imu_error: str | None = None,
+                 calibration: Calibration | None = None, telemetry: Any = None,
+                 log: Any = None, clock: Callable[[], int] = time.monotonic_ns,
+                 bench: BenchRecorder | None = None) -> None:
+        self.cfg = cfg
+        self.client = client
+        self.specs = controllers
+        self.wop = controllers["wop"].compile()
+        self.phi_ctrl = controllers["phi"].compile()
+        self.imu = imu_reader
+        self.imu_error = imu_error
+        self.cal = calibration or Calibration()
+        self.telemetry = telemetry
+        self.log = log
+        self.clock = clock
+        self.bench = bench
+        self.safety = SafetyLayer(cfg.limits, cfg.ramps, cfg.subject.body_mass_kg,
+                                  imu_available=imu_reader is not None, loa=cfg.subject.loa)
+        self.period_ns = cfg.loop.period_ns
+        self.period_s = self.period_ns / 1e9
+        ms = self.period_ns / 1e6
+        self.joint_stale_ticks = max(2, math.ceil(cfg.limits.stale_joint_ms / ms))
+        self.imu_stale_ticks = max(2, math.ceil(cfg.imu.stale_ms / ms))
+        cut = cfg.estimation.theta_velocity_cutoff_hz
+        self.diff_l = LowPassDifferentiator(cut)
+        self.diff_r = LowPassDifferentiator(cut)
+        self.scheduler: DeadlineScheduler | None = None
+        self.inbox: deque[tuple[Callable[[], Any], concurrent.futures.Future[Any]]] = deque()
+        self.recent: deque[tuple[Any, ...]] = deque(maxlen=_RECENT)
+        # tick-owned state
+        self.mcu_armed = False
+        self.mcu_armed_ns = 0
+        self.handshake_seen = client.handshake_ok
+        self._last_js = client.joint_states
+        self._last_status = client.status
+        self._js_stale = 0
+        self._imu_last: ImuSample | None = None
+        self._imu_stale = 0
+        self._prev_theta: tuple[float, float] | None = None
+        self._prev_smp_ns = 0
+        self._last_deadline = 0
+        self.theta_l = self.theta_r = 0.0
+        self.dtheta_l = self.dtheta_r = 0.0
+        self.phi = self.dphi = math.nan
+        self.u_l = self.u_r = 0.0
+        self.tau_l = self.tau_r = 0.0
+        self.tau_meas_l = self.tau_meas_r = 0.0
+        self.peak_tau = 0.0
+        self.last_tick_ns = 0
+        self.ticks = 0
+        self.sent = 0
+        self.fault_log: list[dict[str, Any]] = []
+
+    # ------------------------------------------------------------------ requests to the tick
+    def post(self, fn: Callable[[], Any]) -> concurrent.futures.Future[Any]:
+        """Run fn in the tick thread at the start of the next tick; its result or exception."""
+        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        self.inbox.append((fn, fut))
+        return fut
+
+    async def run_in_tick(self, fn: Callable[[], Any], timeout_s: float = 1.0) -> Any:
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(self.post(fn)), timeout_s)
+        except TimeoutError:
+            raise Refused("the control loop did not run the request within "
+                          f"{timeout_s:g} s (loop stalled?)") from None
+
+    def _drain_inbox(self) -> None:
+        inbox = self.inbox
+        while inbox:
+            fn, fut = inbox.popleft()
+            try:
+                fut.set_result(fn())
+            except BaseException as e:  # noqa: BLE001 - handed back to the requester
+                fut.set_exception(e)
+
+    # ------------------------------------------------------------------ faults
+    def trip(self, kind: FaultKind, detail: str, now_ns: int) -> None:
+        first = self.safety.fault is None
+        f = self.safety.trip(kind, detail, now_ns)
+        if first:
+            rec = {"kind": f.kind.value, "detail": f.detail, "t_ns": f.t_ns,
+                   "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": self.phi,
+                   "tau_l": self.tau_l, "tau_r": self.tau_r}
+            self.fault_log.append(rec)
+            if self.log is not None:
+                self.log.error("fault", **rec)
+
+    def on_overrun_fault(self, consecutive: int) -> None:
+        # called from the scheduler inside the tick thread
+        self.trip(FaultKind.OVERRUN, f"{consecutive} consecutive loop overruns "
+                  f"(limit loop.overrun_fault_count={self.cfg.loop.overrun_fault_count})",
+                  self.clock())
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, tick: Tick) -> None:
+        now = tick.now_ns
+        if self.inbox:
+            self._drain_inbox()
+        s = self.safety
+        c = self.client
+        dt = (tick.deadline_ns - self._last_deadline) / 1e9 if self._last_deadline else \
+            self.period_s
+        self._last_deadline = tick.deadline_ns
+
+        # --- MCU state
+        st = c.status
+        if st is not self._last_status and st is not None:
+            self._last_status = st
+            if st.state == State.FAULT:
+                if s.fault is None:
+                    self.trip(FaultKind.MCU_FAULT, f"MCU latched {st.first_fault.name} "
+                              f"(active {[f.name for f in st.active_faults]})", now)
+                self.mcu_armed = False
+            elif self.mcu_armed and st.state != State.ARMED and \
+                    st.rx_ns > self.mcu_armed_ns + _STATUS_GRACE_NS:
+                self.mcu_armed = False
+                self.trip(FaultKind.MCU_FAULT, f"MCU left ARMED unexpectedly (state "
+                          f"{State(st.state).name})", now)
+        if self.handshake_seen and not c.handshake_ok:
+            self.handshake_seen = False
+            self.mcu_armed = False
+            ident = c.identity
+            cause = ident.reset_cause.name if ident is not None else "unknown"
+            self.trip(FaultKind.MCU_RESET, f"MCU reset detected (reset cause {cause}); "
+                      "handshake lost", now)
+
+        # --- joint state
+        js = c.joint_states
+        latency = -1
+        if js is not self._last_js and js is not None:
+            self._last_js = js
+            self._js_stale = 0
+            th_l = js.left.position_rad - self.cal.theta_zero_l
+            th_r = js.right.position_rad - self.cal.theta_zero_r
+            self.tau_meas_l = js.left.torque_nm
+            self.tau_meas_r = js.right.torque_nm
+            # The MCU samples the encoders when a command arrives, so the send time of the
+            # command a state echoes dates the sample; receive times bunch up when frames
+            # arrive together, and echo steps hide a late tick.
+            t_smp = js.cmd_sent_ns or js.rx_ns
+            if self._prev_theta is not None and t_smp > self._prev_smp_ns:
+                jdt = (t_smp - self._prev_smp_ns) / 1e9
+                bad = (check_encoder_jump(self._prev_theta[0], th_l, jdt, "theta_l", s.limits)
+                       or check_encoder_jump(self._prev_theta[1], th_r, jdt, "theta_r",
+                                             s.limits))
+                if bad is not None:
+                    self.trip(bad[0], bad[1], now)
+            self._prev_theta = (th_l, th_r)
+            self._prev_smp_ns = t_smp
+            self.theta_l, self.theta_r = th_l, th_r
+            if math.isfinite(th_l) and math.isfinite(th_r):
+                self.dtheta_l = self.diff_l.update(th_l, t_smp)
+                self.dtheta_r = self.diff_r.update(th_r, t_smp)
+            latency = js.rx_ns
+        else:
+            self._js_stale += 1
+        if s.fault is None:
+            bad = check_joint_state(self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r,
+                                    0 if self._js_stale < self.joint_stale_ticks
+                                    else self._js_stale * self.period_ns, s.limits)
+            if bad is not None:
+                self.trip(bad[0], bad[1], now)
+
+        # --- IMU
+        imu_valid = False
+        if self.imu is not None:
+            smp = self.imu.latest()
+            if smp is not self._imu_last and smp is not None:
+                self._imu_last = smp
+                self._imu_stale = 0
+                if smp.valid:
+                    self.phi, self.dphi = phi_and_rate(smp, self.cal.mounting)
+                    imu_valid = True
+                else:
+                    self.phi = self.dphi = math.nan
+            else:
+                self._imu_stale += 1
+                imu_valid = self._imu_last is not None and math.isfinite(self.phi)
+            if s.needs_imu and s.fault is None:
+                if self._imu_last is not None and not self._imu_last.valid:
+                    self.trip(FaultKind.NAN, "IMU sample invalid: "
+                              f"{self._imu_last.invalid_reason()}", now)
+                else:
+                    age = None if self._imu_last is None else (
+                        0 if self._imu_stale < self.imu_stale_ticks
+                        else self._imu_stale * self.period_ns)
+                    bad = check_imu(self.phi, self.dphi, age, self.cfg.imu.stale_ms, s.limits)
+                    if bad is not None:
+                        self.trip(bad[0], bad[1], now)
+
+        # --- controllers and the safety layer (the one place limits are applied)
+        uwl = uwr = upl = upr = 0.0
+        if s.fault is None:
+            tl, tr, wl, wr = self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r
+            if s.needs(Mode.WOP):
+                uwl, uwr = self.wop(tl, tr, wl, wr, 0.0, 0.0)
+            if s.needs(Mode.PHI):
+                upl, upr = self.phi_ctrl(tl, tr, wl, wr, self.phi, self.dphi)
+        tau_l, tau_r = s.step(dt, uwl, uwr, upl, upr)
+        self.u_l = s.w_wop * uwl + s.w_phi * upl
+        self.u_r = s.w_wop * uwr + s.w_phi * upr
+
+        # --- the command
+        if self.mcu_armed and not s.armed:
+            # faded out (or faulted): zero went out last tick; leave ARMED on the MCU too
+            self.mcu_armed = False
+            c.submit(Op.DISARM)
+        if self.mcu_armed:
+            c.send_torque(tau_l, tau_r, 1)
+        else:
+            c.send_heartbeat()
+        sent = self.clock()
+        self.tau_l, self.tau_r = tau_l, tau_r
+        a = abs(tau_l) if abs(tau_l) > abs(tau_r) else abs(tau_r)
+        if a > self.peak_tau:
+            self.peak_tau = a
+        self.ticks += 1
+        self.last_tick_ns = now
+
+        flags = ((FLAG_SATURATED if s.saturation < 1.0 else 0) | (FLAG_SLEWED if s.slewed else 0)
+                 | (FLAG_FAULT if s.fault is not None else 0)
+                 | (FLAG_IMU_VALID if imu_valid else 0)
+                 | (FLAG_MCU_ARMED if self.mcu_armed else 0)
+                 | (FLAG_CROSSFADE if s.crossfading else 0))
+        rec = (now, self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r, self.phi,
+               self.dphi, self.u_l, self.u_r, tau_l, tau_r, self.tau_meas_l, self.tau_meas_r,
+               s.target_mode.value, s.loa, flags,
+               self.scheduler.overruns if self.scheduler is not None else 0)
+        self.recent.append(rec)
+        if self.telemetry is not None:
+            self.telemetry.record(rec)
+        if self.bench is not None:
+            self.bench.add(tick.deadline_ns, now, self.clock() - now,
+                           sent - latency if latency >= 0 else -1)
+
+    # ------------------------------------------------------------------ operations (asyncio)
+    async def arm(self) -> None:
+        s = self.safety
+        if s.fault is not None:
+            raise Refused(f"faulted ({s.fault.kind.value}: {s.fault.detail}); "
+                          "`movexctl clear` first")
+        if not self.client.handshake_ok:
+            raise Refused("the MCU handshake has not succeeded: "
+                          f"{self.client.handshake_error or 'not connected'}")
+        if not self.mcu_armed:
+            fut = self.client.submit(Op.ARM, value=codec.u32_to_i32(self.client.schema_crc32))
+            try:
+                reply = await asyncio.wait_for(asyncio.wrap_future(fut), 1.0)
+            except TimeoutError:
+                raise Refused("the MCU did not answer ARM within 1 s") from None
+            if reply.result != Result.OK:
+                raise Refused(f"the MCU refused ARM: {Result(reply.result).name}")
+
+            def mark() -> None:
+                self.mcu_armed = True
+                self.mcu_armed_ns = self.clock()
+                self.safety.arm()
+            await self.run_in_tick(mark)
+        else:
+            await self.run_in_tick(self.safety.arm)
+
+    async def set_mode(self, mode: str) -> None:
+        m = Mode(mode)
+        s = self.safety
+        if m is Mode.OFF:
+            await self.run_in_tick(s.disarm)
+            return
+        if m is Mode.PHI and self.imu is None:
+            raise Refused("mode phi needs the IMU, which is not available"
+                          + (f" ({self.imu_error})" if self.imu_error else ""))
+        if s.target_mode is Mode.OFF:
+            await self.arm()
+        await self.run_in_tick(lambda: s.request_mode(m))
+
+    async def clear(self) -> dict[str, Any]:
+        s = self.safety
+        c = self.client
+        st = c.status
+        if st is not None and st.state == State.FAULT:
+            try:
+                reply = await asyncio.wait_for(asyncio.wrap_future(c.submit(Op.CLEAR)), 1.0)
+            except TimeoutError:
+                raise Refused("the MCU did not answer CLEAR within 1 s") from None
+            if reply.result != Result.OK:
+                raise Refused(f"the MCU refused CLEAR: {Result(reply.result).name} "
+                              "(the cause is still present)")
+        if not c.handshake_ok:
+            await self.handshake()
+        if self._js_stale >= self.joint_stale_ticks:
+            raise Refused(f"joint states still stale (none for {self._js_stale} ticks); "
+                          "check the link to the motor board")
+        if self.scheduler is not None:
+            self.scheduler.reset_fault()
+        cleared = await self.run_in_tick(s.clear)
+        return {"cleared": None if cleared is None else
+                {"kind": cleared.kind.value, "detail": cleared.detail}}
+
+    async def handshake(self) -> None:
+        loop = asyncio.get_running_loop()
+        c = self.client
+        try:
+            await loop.run_in_executor(None, c.handshake, 1.0)
+            await loop.run_in_executor(None, c.set_config, Param.CMD_TIMEOUT_MS,
+                                       self.cfg.link.command_timeout_ms)
+        except (HandshakeError, RequestError) as e:
+            raise Refused(f"MCU handshake failed: {e}") from None
+        self.handshake_seen = True
+
+    async def calibrate(self, seconds: float = 1.0) -> dict[str, Any]:
+        """Standing calibration: the subject stands still and upright; refuses otherwise."""
+        s = self.safety
+        if s.target_mode is not Mode.OFF or s.armed:
+            raise Refused("calibrate only in mode off (disarmed); the subject stands still")
+        if s.fault is not None:
+            raise Refused(f"faulted ({s.fault.kind.value}); clear first")
+        joints: list[tuple[float, float]] = []
+        imu: list[ImuSample] = []
+        last_js = last_imu = None
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            js = self.client.joint_states
+            if js is not None and js is not last_js:
+                last_js = js
+                joints.append((js.left.position_rad, js.right.position_rad))
+            if self.imu is not None:
+                smp = self.imu.latest()
+                if smp is not None and smp is not last_imu:
+                    last_imu = smp
+                    imu.append(smp)
+            await asyncio.sleep(0.01)
+        if len(joints) < 10:
+            raise Refused(f"calibration needs joint states; got {len(joints)} in {seconds} s")
+        spread = max(max(j[i] for j in joints) - min(j[i] for j in joints) for i in (0, 1))
+        if spread > math.radians(1.0):
+            raise Refused(f"the subject moved: a hip angle varied by {math.degrees(spread):.1f}°"
+                          " (allowed 1.0°); stand still, upright, and repeat")
+        zl = sum(j[0] for j in joints) / len(joints)
+        zr = sum(j[1] for j in joints) / len(joints)
+        if abs(zl) > 0.35 or abs(zr) > 0.35:
+            raise Refused(f"hip angles ({math.degrees(zl):.1f}°, {math.degrees(zr):.1f}°) are "
+                          "not upright (allowed ±20°); stand upright and repeat")
+        base = MountingCalibration.from_axes(self.cfg.imu.mounting.forward,
+                                             self.cfg.imu.mounting.right,
+                                             self.cfg.imu.mounting.distal)
+        mounting = self.cal.mounting
+        if self.imu is not None:
+            try:
+                mounting = base.refined_by_standing(imu)
+            except CalibrationError as e:
+                raise Refused(str(e)) from None
+        cal = Calibration(zl, zr, mounting, f"standing calibration {time.strftime('%F %T')}")
+        path = self.cfg.calibration.file
+        saved = str(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(cal.to_json(), indent=1))
+            os.replace(tmp, path)
+        except OSError as e:
+            saved = f"not saved ({e}); applies until restart"
+
+        def apply() -> None:
+            self.cal = cal
+            self._prev_theta = None
+            self.diff_l.reset()
+            self.diff_r.reset()
+        await self.run_in_tick(apply)
+        return {"theta_zero_l_rad": zl, "theta_zero_r_rad": zr, "imu": self.imu is not None,
+                "saved": saved, "samples": {"joint": len(joints), "imu": len(imu)}}
+
+    # ------------------------------------------------------------------ views
+    def status(self) -> dict[str, Any]:
+        s = self.safety
+        c = self.client
+        now = self.clock()
+        sched = self.scheduler.stats() if self.scheduler is not None else {}
+        js = c.joint_states
+        imu_age = None
+        if self.imu is not None:
+            a = self.imu.age_ns(now)
+            imu_age = None if a is None else round(a / 1e6, 3)
+        ident = c.identity
+        tel = self.telemetry.stats() if self.telemetry is not None else {"enabled": False}
+        f = s.fault
+        spec_w, spec_p = self.specs["wop"], self.specs["phi"]
+        return {
+            "mode": s.target_mode.value,
+            "armed": s.armed,
+            "mcu_armed": self.mcu_armed,
+            "loa_percent": round(s.loa * 100, 3),
+            "loa_target_percent": round(s.loa_target * 100, 3),
+            "loa_max_percent": round(s.limits.loa_max * 100, 3),
+            "mass_kg": s.body_mass_kg,
+            "controller": {"wop": str(getattr(spec_w, "path", "")),
+                           "phi": str(getattr(spec_p, "path", "")),
+                           "wop_provenance": _provenance(spec_w),
+                           "phi_provenance": _provenance(spec_p)},
+            "loop": {"rate_hz": self.cfg.loop.rate_hz, **sched},
+            "sensors": {"joint_age_ms": None if js is None else round((now - js.rx_ns) / 1e6, 3),
+                        "imu_age_ms": imu_age, "imu": self.imu is not None,
+                        "imu_error": self.imu_error},
+            "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": _num(self.phi),
+            "tau_l": self.tau_l, "tau_r": self.tau_r,
+            "faults": {"active": None if f is None else {"kind": f.kind.value,
+                                                         "detail": f.detail},
+                       "past": len(s.history)},
+            "telemetry": tel,
+            "calibration": self.cal.source,
+            "versions": {"daemon": __version__,
+                         "protocol": ".".join(map(str, codec.PROTOCOL_VERSION)),
+                         "schema_crc32": f"0x{codec.SCHEMA_CRC32:08X}",
+                         "firmware": None if ident is None else
+                         ".".join(map(str, ident.fw_version)),
+                         "firmware_protocol": None if ident is None else
+                         ".".join(map(str, ident.proto_version)),
+                         "reset_cause": None if ident is None else ident.reset_cause.name,
+                         "imu": self.imu_error or ("ok" if self.imu is not None else None)},
+        }
+
+    def faults(self) -> dict[str, Any]:
+        f = self.safety.fault
+        return {"active": [] if f is None else [{"kind": f.kind.value, "detail": f.detail,
+                                                 "t_ns": f.t_ns}],
+                "past": [{"kind": h.kind.value, "detail": h.detail, "t_ns": h.t_ns}
+                         for h in self.safety.history]}
+
+    def recent_samples(self, max_n: int = 500, since_ns: int = 0) -> dict[str, Any]:
+        rows = [list(r) for r in list(self.recent)[-max_n:] if r[0] > since_ns]
+        for r in rows:
+            for i, v in enumerate(r):
+                if isinstance(v, float) and not math.isfinite(v):
+                    r[i] = None
+        return {"fields": list(FIELDS), "samples": rows}
+
+
+def _num(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def _provenance(spec: Any) -> Any:
+    p = getattr(spec, "provenance", None)
+    if isinstance(p, dict):
+        keep = ("tool_version", "date", "data", "tasks", "solver", "lam")
+        return {k: p[k] for k in keep if k in p} or {"keys": sorted(p)[:8]}
+    return p

@@ -1,0 +1,512 @@
+"""Assembly of the daemon: links, simulators, IMU, telemetry, control socket, systemd, shutdown.
+
+Everything here is I/O at the edges; the decisions live in :mod:`movexd.daemon` and
+:mod:`movexd.safety`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import math
+import os
+import resource
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from firmware_protocol import codec
+from firmware_protocol.client import HandshakeError, RequestError, Stm32Client
+
+from . import __version__
+from .config import Config
+from .control import ControlServer
+from .control import Refused as ControlRefused
+from .controller import ControllerFileError, ControllerSpec, load_controller
+from .daemon import BenchRecorder, Daemon, load_calibration
+from .imu import ImuError, MountingCalibration
+from .logging import configure as configure_logging
+from .logging import get_logger
+from .loop import ThreadTickSource, apply_realtime
+from .safety import FaultKind
+from .safety import Refused as SafetyRefused
+from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
+
+IMU_INJECTIONS = ("imu-stop", "imu-resume", "imu-nan", "imu-invalid", "imu-corrupt",
+                  "imu-mute", "imu-unmute")
+
+
+class StartupError(Exception):
+    def __init__(self, message: str, exit_code: int = 3) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+@dataclasses.dataclass
+class SimHardware:
+    """The in-process simulators of `movexd --sim`: one gait, one clock origin."""
+
+    stm32: Any
+    imu: Any | None
+    imu_port: str | None
+
+    def inject(self, kind: str) -> str:
+        from firmware_protocol.sim.stm32_runner import parse_injection
+
+        if kind.partition("=")[0] in IMU_INJECTIONS:
+            if self.imu is None:
+                raise ControlRefused("no simulated IMU in this configuration")
+            name, _, arg = kind.partition("=")
+            n = int(arg) if arg else 1_000_000
+            action = {"imu-stop": lambda: self.imu.stop_stream(),
+                      "imu-resume": lambda: self.imu.resume_stream(),
+                      "imu-mute": lambda: self.imu.mute(),
+                      "imu-unmute": lambda: self.imu.mute(False),
+                      "imu-nan": lambda: self.imu.inject_nan(n),
+                      "imu-invalid": lambda: self.imu.inject_invalid(n),
+                      "imu-corrupt": lambda: self.imu.inject_corruption(n)}[name]
+            action()
+            return kind
+        try:
+            inj = parse_injection(kind)
+        except ValueError as e:
+            raise ControlRefused(f"{e}; IMU kinds: {', '.join(IMU_INJECTIONS)}") from None
+        self.stm32.call(lambda m, now: inj.apply(m, now))
+        return kind
+
+    def stop(self) -> None:
+        if self.imu is not None:
+            self.imu.stop()
+        self.stm32.stop()
+
+
+def _load_controllers(cfg: Config) -> dict[str, ControllerSpec]:
+    specs: dict[str, ControllerSpec] = {}
+    problems = []
+    for name in ("wop", "phi"):
+        path = getattr(cfg.controllers, name)
+        try:
+            spec = load_controller(path)
+        except ControllerFileError as e:
+            problems.append(f"controllers.{name}: {e}")
+            continue
+        if spec.mode != name:
+            problems.append(f"controllers.{name}: {path} is a {spec.mode} controller; "
+                            f"allowed: a {name} controller file")
+        specs[name] = spec
+    if problems:
+        raise StartupError("; ".join(problems), exit_code=2)
+    return specs
+
+
+class Runtime:
+    def __init__(self, cfg: Config, args: argparse.Namespace) -> None:
+        self.cfg = cfg
+        self.args = args
+        self.log = get_logger("movexd")
+        self.sim: SimHardware | None = None
+        self.client: Stm32Client | None = None
+        self.imu_session: Any = None
+        self.telemetry: Any = None
+        self.daemon: Daemon | None = None
+        self.tick_source: ThreadTickSource | None = None
+        self.server: ControlServer | None = None
+        self.notifier = Notifier()
+        self.started_ns = time.monotonic_ns()
+        self.exit_code = 0
+        self.grant: Any = None
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def build(cls, cfg: Config, args: argparse.Namespace) -> Runtime:
+        configure_logging(cfg.log.level)
+        rt = cls(cfg, args)
+        specs = _load_controllers(cfg)
+        try:
+            rt._build(specs)
+        except BaseException:
+            rt._teardown()
+            raise
+        return rt
+
+    def _build(self, specs: dict[str, ControllerSpec]) -> None:
+        cfg, args = self.cfg, self.args
+        gait_t0 = time.monotonic_ns()
+        if args.sim:
+            transport = self._start_sim(gait_t0)
+        else:
+            if args.sim_inject or args.sim_mode != "off":
+                raise StartupError("--sim-inject and --sim-mode need --sim", exit_code=2)
+            transport = self._open_link()
+        self.client = client = Stm32Client(transport).start()
+        handshake_error = None
+        try:
+            ident = client.handshake(timeout_s=2.0)
+            client.set_config(codec.Param.CMD_TIMEOUT_MS, cfg.link.command_timeout_ms)
+            self.log.info("mcu_handshake", firmware=".".join(map(str, ident.fw_version)),
+                          protocol=".".join(map(str, ident.proto_version)),
+                          reset_cause=ident.reset_cause.name,
+                          command_timeout_ms=cfg.link.command_timeout_ms)
+        except (HandshakeError, RequestError) as e:
+            handshake_error = str(e)
+            self.log.error("mcu_handshake_failed", error=handshake_error, link=transport.name)
+
+        # IMU
+        imu_reader, imu_error = None, None
+        if cfg.imu.enabled:
+            port = (self.sim.imu_port if self.sim is not None else None) or cfg.imu.port
+            try:
+                from .imu import ImuSession
+
+                self.imu_session = ImuSession.open(port, baud=cfg.imu.baud,
+                                                   rate_hz=cfg.imu.rate_hz, timeout_s=0.3)
+                imu_reader = self.imu_session.start_reader()
+                self.log.info("imu_streaming", port=port, rate_hz=cfg.imu.rate_hz,
+                              baud=cfg.imu.baud)
+            except (ImuError, OSError) as e:
+                imu_error = str(e)
+                self.log.error("imu_unavailable", port=port, error=imu_error,
+                               effect="mode phi refused; wop works")
+        else:
+            imu_error = "imu.enabled is false"
+
+        m = cfg.imu.mounting
+        configured = MountingCalibration.from_axes(m.forward, m.right, m.distal)
+        cal, note = load_calibration(cfg.calibration.file, configured)
+        self.log.info("calibration", note=note)
+
+        # telemetry (never fatal: control without a record is reported, not refused)
+        if not args.no_telemetry:
+            self.telemetry = self._open_telemetry(specs, client)
+
+        bench = None
+        if args.bench_json is not None:
+            dur = args.duration or 30.0
+            bench = BenchRecorder(int(dur * cfg.loop.rate_hz * 1.2) + 1000)
+        self.daemon = d = Daemon(cfg, client, specs, imu_reader=imu_reader, imu_error=imu_error,
+                                 calibration=cal, telemetry=self.telemetry,
+                                 log=get_logger("tick"), bench=bench)
+        if handshake_error is not None:
+            d.trip(FaultKind.HANDSHAKE, handshake_error, time.monotonic_ns())
+
+        # real time: memory locked for the process, FIFO for the tick thread only
+        self.grant = apply_realtime(fifo_priority=None, cpu=cfg.loop.cpu,
+                                    mlockall=cfg.loop.mlockall, whole_process=True)
+        self.tick_source = ThreadTickSource(
+            cfg.loop.period_ns, d.tick, overrun_fault_count=cfg.loop.overrun_fault_count,
+            on_fault=d.on_overrun_fault, fifo_priority=cfg.loop.sched_fifo_priority,
+            cpu=cfg.loop.cpu)
+
+    def _start_sim(self, gait_t0: int) -> Any:
+        from firmware_protocol.sim.gait import FourierGait
+        from firmware_protocol.sim.stm32 import Stm32Model
+        from firmware_protocol.sim.stm32_runner import Stm32SimRunner, parse_injection
+        from firmware_protocol.transport.can import CanTransport
+
+        cfg, args = self.cfg, self.args
+        if cfg.link.kind != "can" or cfg.link.can.interface != "virtual":
+            raise StartupError("--sim needs link.kind: can with link.can.interface: virtual "
+                               f"(got {cfg.link.kind}/{cfg.link.can.interface})", exit_code=2)
+        stm32_inj, imu_inj = [], []
+        for text in args.sim_inject:
+            kind = text.partition("@")[0]
+            if kind.partition("=")[0] in IMU_INJECTIONS:
+                at = text.partition("@")[2]
+                try:
+                    imu_inj.append((float(at or 0.0), kind))
+                except ValueError:
+                    raise StartupError(f"--sim-inject {text!r}: time {at!r} is not a number "
+                                       "of seconds", exit_code=2) from None
+            else:
+                try:
+                    stm32_inj.append(parse_injection(text))
+                except ValueError as e:
+                    raise StartupError(f"--sim-inject: {e}", exit_code=2) from None
+        gait = FourierGait()
+        channel = cfg.link.can.channel
+        model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=gait, trajectory_t0_ns=gait_t0)
+        runner = Stm32SimRunner(CanTransport(interface="virtual", channel=channel), model,
+                                injections=stm32_inj).start()
+        imu = imu_port = None
+        if cfg.imu.enabled:
+            from .imu.sim import SimulatedImu
+
+            imu = SimulatedImu(gait, epoch_ns=gait_t0, baud=cfg.imu.baud, seed=1)
+            imu_port = imu.start_pty()
+        self.sim = SimHardware(runner, imu, imu_port)
+        self._imu_injections = imu_inj
+        return CanTransport(interface="virtual", channel=channel)
+
+    def _open_link(self) -> Any:
+        from firmware_protocol.transport.can import CanTransport
+        from firmware_protocol.transport.uart import UartTransport
+
+        link = self.cfg.link
+        try:
+            if link.kind == "uart":
+                return UartTransport.open(link.uart.port, link.uart.baud)
+            return CanTransport(interface=link.can.interface, channel=link.can.channel,
+                                bitrate=link.can.bitrate)
+        except Exception as e:  # python-can and pyserial raise many kinds
+            where = (f"UART {link.uart.port} at {link.uart.baud} baud" if link.kind == "uart"
+                     else f"CAN {link.can.interface}:{link.can.channel}")
+            raise StartupError(f"cannot open the link to the motor board ({where}): {e}") from e
+
+    def _open_telemetry(self, specs: dict[str, ControllerSpec], client: Stm32Client) -> Any:
+        from .telemetry.writer import TelemetryWriter
+
+        cfg = self.cfg
+        ident = client.identity
+        header = {"daemon_version": __version__,
+                  "config": _plain(dataclasses.asdict(cfg)),
+                  "controllers": {k: {"path": str(v.path), "provenance": _plain(v.provenance)}
+                                  for k, v in specs.items()},
+                  "protocol_version": list(codec.PROTOCOL_VERSION),
+                  "schema_crc32": codec.SCHEMA_CRC32,
+                  "firmware": None if ident is None else {
+                      "version": list(ident.fw_version), "protocol": list(ident.proto_version),
+                      "reset_cause": ident.reset_cause.name},
+                  "sim": bool(self.args.sim)}
+        try:
+            w = TelemetryWriter(cfg.telemetry.dir, header,
+                                max_file_bytes=int(cfg.telemetry.rotate_mb * 1024 * 1024),
+                                buffer_records=cfg.telemetry.buffer_records).start()
+            self.log.info("telemetry", dir=str(cfg.telemetry.dir))
+            return w
+        except OSError as e:
+            self.log.error("telemetry_unavailable", dir=str(cfg.telemetry.dir), error=str(e),
+                           effect="control runs; nothing is recorded")
+            return None
+
+    # ------------------------------------------------------------------ serve
+    async def serve(self) -> int:
+        d, cfg = self.daemon, self.cfg
+        assert d is not None and self.tick_source is not None
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        try:
+            self.server = ControlServer(cfg.control.socket, self.handle, group=cfg.control.group)
+            os.makedirs(os.path.dirname(os.path.abspath(cfg.control.socket)), exist_ok=True)
+            await self.server.start()
+        except (OSError, RuntimeError) as e:
+            self.log.error("control_socket_unavailable", path=str(cfg.control.socket),
+                           error=str(e))
+            self._teardown()
+            print(f"movexd: cannot serve the control socket {cfg.control.socket}: {e}",
+                  file=sys.stderr)
+            return 3
+        if self.server.group_warning:
+            self.log.warning("control_group", note=self.server.group_warning)
+        d.scheduler = self.tick_source.start()
+        self.log.info("ready", socket=str(cfg.control.socket), rate_hz=cfg.loop.rate_hz,
+                      realtime=self.grant.as_dict() if self.grant else None,
+                      tick_thread=(self.tick_source.grant.as_dict()
+                                   if self.tick_source.grant else None),
+                      imu=d.imu is not None, sim=bool(self.args.sim),
+                      startup_ms=round((time.monotonic_ns() - self.started_ns) / 1e6, 1))
+        self.notifier.ready(self._status_text())
+        tasks = [asyncio.create_task(self._supervise(stop))]
+        if self.args.duration is not None:
+            loop.call_later(self.args.duration, stop.set)
+        if self.sim is not None:
+            for at, kind in getattr(self, "_imu_injections", []):
+                loop.call_later(at, self.sim.inject, kind)
+        if self.args.sim and self.args.sim_mode != "off":
+            tasks.append(asyncio.create_task(self._sim_start_mode(self.args.sim_mode)))
+        await stop.wait()
+        await self._shutdown()
+        for t in tasks:
+            t.cancel()
+        return self.exit_code
+
+    async def _sim_start_mode(self, mode: str) -> None:
+        d = self.daemon
+        assert d is not None
+        try:
+            await d.set_mode(mode)
+            self.log.info("sim_mode", mode=mode, loa_percent=d.safety.loa_target * 100)
+        except SafetyRefused as e:
+            self.log.error("sim_mode_refused", mode=mode, reason=str(e))
+
+    async def _supervise(self, stop: asyncio.Event) -> None:
+        """Watchdog pings while the loop is healthy, STATUS= and the status line."""
+        d = self.daemon
+        assert d is not None
+        pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
+        interval = self.args.status_interval
+        if interval is None:
+            interval = 1.0 if self.args.sim else 0.0
+        next_line = time.monotonic() + interval if interval else math.inf
+        last_ticks, last_t = d.ticks, time.monotonic()
+        last_status = ""
+        stale_limit_ns = max(100_000_000, 20 * cfg_period(self.cfg))
+        while not stop.is_set():
+            await asyncio.sleep(0.05)
+            now_ns = time.monotonic_ns()
+            healthy = d.last_tick_ns > 0 and now_ns - d.last_tick_ns < stale_limit_ns
+            pinger.poll(now_ns, healthy)
+            text = self._status_text()
+            if text != last_status:
+                self.notifier.status(text)
+                last_status = text
+            if time.monotonic() >= next_line:
+                t = time.monotonic()
+                rate = (d.ticks - last_ticks) / (t - last_t)
+                last_ticks, last_t = d.ticks, t
+                print(self._status_line(rate), flush=True)
+                d.peak_tau = 0.0
+                next_line += interval
+
+    def _status_text(self) -> str:
+        d = self.daemon
+        if d is None:
+            return "starting"
+        f = d.safety.fault
+        return (f"mode {d.safety.target_mode.value}, LOA {d.safety.loa * 100:.0f} %, "
+                + (f"FAULT {f.kind.value}: {f.detail}" if f else "no fault"))
+
+    def _status_line(self, rate: float) -> str:
+        d = self.daemon
+        assert d is not None
+        s = d.safety
+        sched = d.scheduler.stats() if d.scheduler else {"overruns": 0}
+        f = s.fault
+        el = (time.monotonic_ns() - self.started_ns) / 1e9
+        tel = d.telemetry.dropped if d.telemetry is not None else "off"
+        return (f"[{el:6.1f}s] mode={s.target_mode.value:<4} LOA={s.loa * 100:5.1f}% "
+                f"rate={rate:6.1f}Hz overruns={sched['overruns']} "
+                f"peak|tau|={d.peak_tau:5.2f}Nm theta_r={d.theta_r:+.3f} phi="
+                + (f"{d.phi:+.3f}" if math.isfinite(d.phi) else "  n/a ")
+                + f" dropped={tel} fault=" + (f"{f.kind.value} ({f.detail})" if f else "none"))
+
+    async def _shutdown(self) -> None:
+        d = self.daemon
+        assert d is not None
+        self.notifier.stopping("fading out")
+        t0 = time.monotonic()
+        try:
+            await d.run_in_tick(d.safety.disarm, timeout_s=0.5)
+        except SafetyRefused:
+            pass
+        # wait for the fade (≤ ramps.stop_fade_s) and the MCU disarm the tick then sends
+        while (d.safety.armed or d.mcu_armed) and time.monotonic() - t0 < 0.6:
+            await asyncio.sleep(0.005)
+        fade_s = time.monotonic() - t0
+        if self.server is not None:
+            await self.server.close()
+        self._teardown()
+        sched = d.scheduler.stats() if d.scheduler else {}
+        summary = {"ticks": d.ticks, **{k: sched.get(k) for k in ("overruns", "missed")},
+                   "seconds": round((time.monotonic_ns() - self.started_ns) / 1e9, 2),
+                   "fade_s": round(fade_s, 3),
+                   "faults": [f["kind"] for f in d.fault_log],
+                   "telemetry_dropped": None if d.telemetry is None else d.telemetry.dropped,
+                   "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+        self.log.info("stopped", **summary)
+        if self.args.sim or self.args.duration is not None:
+            print("summary: " + " ".join(f"{k}={v}" for k, v in summary.items()), flush=True)
+        if self.args.bench_json is not None and d.bench is not None:
+            from .cli import write_bench
+
+            ru = resource.getrusage(resource.RUSAGE_SELF)
+            write_bench(self.args.bench_json, d.bench, self.cfg.loop.period_ns,
+                        {"cpu_s": ru.ru_utime + ru.ru_stime, "rss_mb": ru.ru_maxrss / 1024,
+                         "seconds": summary["seconds"]})
+
+    def _teardown(self) -> None:
+        if self.tick_source is not None:
+            self.tick_source.stop()
+            self.tick_source = None
+        c = self.client
+        if c is not None:
+            try:
+                if c.handshake_ok:
+                    c.request(codec.Op.DISARM, timeout_s=0.3)
+            except (RequestError, OSError):
+                pass
+            c.close()
+            self.client = None
+        if self.imu_session is not None:
+            try:
+                self.imu_session.close()
+            except (ImuError, OSError):
+                pass
+            self.imu_session = None
+        if self.telemetry is not None:
+            self.telemetry.close()
+        if self.sim is not None:
+            self.sim.stop()
+            self.sim = None
+
+    # ------------------------------------------------------------------ control requests
+    async def handle(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        d = self.daemon
+        assert d is not None
+        s = d.safety
+        try:
+            if op == "status":
+                return d.status()
+            if op == "mode":
+                await d.set_mode(args["mode"])
+                return {"mode": s.target_mode.value,
+                        "message": f"mode {s.target_mode.value}"
+                        + (" (cross-fading)" if s.crossfading else "")}
+            if op == "arm":
+                await d.arm()
+                return {"mode": s.target_mode.value, "message": "armed (mode zero)"}
+            if op == "disarm":
+                await d.set_mode("off")
+                return {"mode": "off", "message": "disarming: torque fades to zero"}
+            if op == "loa":
+                pct = float(args["percent"])
+                await d.run_in_tick(lambda: s.request_loa(pct / 100.0))
+                return {"loa_target_percent": pct,
+                        "message": f"LOA target {pct:g} % (ramping at "
+                                   f"{self.cfg.ramps.loa_rate_per_s * 100:g} %/s)"}
+            if op == "mass":
+                kg = float(args["kg"])
+                await d.run_in_tick(lambda: s.set_body_mass(kg))
+                return {"mass_kg": kg, "message": f"body mass {kg:g} kg"}
+            if op == "clear":
+                r = await d.clear()
+                return {**r, "mode": "off", "message": "fault cleared; mode off (arm again)"
+                        if r["cleared"] else "no fault to clear"}
+            if op == "faults":
+                return d.faults()
+            if op == "calibrate":
+                return await d.calibrate()
+            if op == "telemetry":
+                return d.recent_samples(int(args.get("max", 500)), int(args.get("since_ns", 0)))
+            if op == "sim_inject":
+                if self.sim is None:
+                    raise ControlRefused("sim_inject works only when movexd runs with --sim")
+                return {"injected": self.sim.inject(str(args["kind"]))}
+        except SafetyRefused as e:
+            raise ControlRefused(str(e)) from None
+        raise ControlRefused(f"op {op!r} is not handled by this daemon")
+
+
+def cfg_period(cfg: Config) -> int:
+    return cfg.loop.period_ns
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    return str(x)
+
+
+
