@@ -26,7 +26,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 
 from . import codec
-from .codec import MSG, Fault, Op, Param, ResetCause, Result, State
+from .codec import MSG, Fault, Joint, Op, Param, ResetCause, Result, State
 from .transport.base import Received, Transport, TransportClosed
 
 RETRY_INTERVAL_S = 0.025
@@ -335,7 +335,8 @@ class Stm32Client:
             self._schema = (int(s["schema_crc32"]), int(s["build_id"]), rx_ns)
             self._publish_identity()
         elif name == "FAULT_EVENT":
-            self.fault_events.append(FaultEvent(_fault(s["code"]), int(s["joint"]),
+            # Joint(...) refuses a joint outside the DBC's 0..2 (a decode error, as for code)
+            self.fault_events.append(FaultEvent(_fault(s["code"]), int(Joint(int(s["joint"]))),
                                                 float(s["value"]), int(s["mcu_time_ms"]), rx_ns))
             self.fault_events_total += 1
 
