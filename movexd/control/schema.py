@@ -39,7 +39,12 @@ def _number(name: str, lo: float, hi: float, unit: str) -> Callable[[Any], float
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SchemaError("invalid_argument",
                               f"{name} must be a number ({unit}), got {type(value).__name__}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an int beyond float range: out of range, not a crash
+            raise SchemaError("invalid_argument",
+                              f"{name} (an integer of {value.bit_length()} bits) is out of "
+                              f"range: allowed {lo:g}..{hi:g} {unit}") from None
         if not math.isfinite(v):
             raise SchemaError("invalid_argument", f"{name} must be finite, got {v}")
         if not lo <= v <= hi:
