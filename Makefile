@@ -27,3 +27,8 @@ install:
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
+
+# Fuzz campaign: 1e5 inputs per parser (python -m movexd.fuzz --help); a subset runs in `make test`.
+.PHONY: fuzz
+fuzz: $(STAMP)
+	$(PY) -m movexd.fuzz --n 100000
