@@ -32,8 +32,13 @@ loop:
   cpu: null                  # null: no pinning; or the CPU number to pin the daemon to (e.g. 3)
   sched_fifo_priority: 80    # null: SCHED_OTHER; or 1..99. Used only when permitted; status says
   mlockall: true             # lock memory so the tick never page-faults (needs LimitMEMLOCK)
+  spin_us: 0                 # 0..400: wake early and spin to each deadline (exact wakes, costs
+                             # spin/period of a core); measure on the Pi with `make bench`
 
 estimation:
+  theta_velocity_source: mcu       # mcu | host. mcu: the board's count difference on its own clock
+                                   # (measured RMS error 0.015 rad/s vs 0.071 for host with 150 µs
+                                   # link jitter, see docs/daemon.md); host: see below
   theta_velocity_cutoff_hz: 40.0   # 1..rate/4: low-pass cut-off on the encoder finite difference
                                    # (lower: less noise, more lag; see movexd/estimation.py)
 

@@ -23,6 +23,7 @@ loop:
   cpu: null
   sched_fifo_priority: 80    # granted only when permitted (root / CAP_SYS_NICE); works without
   mlockall: false            # unprivileged users usually have a small RLIMIT_MEMLOCK
+  spin_us: 150              # wake 150 µs early and spin to the deadline: exact, warm wakes
 
 limits:
   torque_limit_nm: 10.0

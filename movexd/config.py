@@ -109,6 +109,9 @@ class LoopConfig:
     cpu: int | None = None  # pin the process to this CPU; None: leave affinity alone
     sched_fifo_priority: int | None = 80  # None: stay SCHED_OTHER
     mlockall: bool = True
+    # Wake this long before each deadline and spin up to it: exact wakes and a warm CPU, for
+    # spin_us / period of one core. 0: sleep on the timer to the deadline itself.
+    spin_us: int = 0
 
     @property
     def period_ns(self) -> int:
@@ -117,7 +120,10 @@ class LoopConfig:
 
 @dataclass(frozen=True, slots=True)
 class EstimationConfig:
-    theta_velocity_cutoff_hz: float = 40.0  # low-pass on the encoder finite difference
+    # "mcu": the board's velocity (encoder counts over 2 ms on the MCU clock: immune to host and
+    # link timing); "host": a low-pass filtered derivative of the positions on the Pi.
+    theta_velocity_source: str = "mcu"
+    theta_velocity_cutoff_hz: float = 40.0  # low-pass on the encoder finite difference (host)
 
 
 @dataclass(frozen=True, slots=True)
@@ -373,7 +379,7 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
 
     # loop
     d = r.section(data, "loop", "", ("rate_hz", "overrun_fault_count", "cpu",
-                                     "sched_fifo_priority", "mlockall"))
+                                     "sched_fifo_priority", "mlockall", "spin_us"))
     loop = LoopConfig(
         rate_hz=int(r.number(d, "rate_hz", "loop.", 500, 100, 1000, integer=True, unit="Hz")),
         overrun_fault_count=int(r.number(d, "overrun_fault_count", "loop.", 5, 1, 1000,
@@ -382,10 +388,15 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         sched_fifo_priority=r.optional_int(d, "sched_fifo_priority", "loop.", 80, 1, 99,
                                            "stay SCHED_OTHER"),
         mlockall=r.boolean(d, "mlockall", "loop.", True),
+        spin_us=int(r.number(d, "spin_us", "loop.", 0, 0, 400, integer=True, unit="µs")),
     )
+    if loop.spin_us * 2000 >= loop.period_ns:
+        r.bad("loop.spin_us", loop.spin_us, "less than half the loop period")
 
-    d = r.section(data, "estimation", "", ("theta_velocity_cutoff_hz",))
+    d = r.section(data, "estimation", "", ("theta_velocity_source", "theta_velocity_cutoff_hz"))
     estimation = EstimationConfig(
+        theta_velocity_source=r.string(d, "theta_velocity_source", "estimation.", "mcu",
+                                       ("mcu", "host")),
         theta_velocity_cutoff_hz=r.number(d, "theta_velocity_cutoff_hz", "estimation.",
                                           min(40.0, loop.rate_hz / 4.0),
                                           1.0, loop.rate_hz / 4.0, unit="Hz (at most rate/4)"),

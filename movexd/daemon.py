@@ -144,6 +144,7 @@ class Daemon:
         ms = self.period_ns / 1e6
         self.joint_stale_ticks = max(2, math.ceil(cfg.limits.stale_joint_ms / ms))
         self.imu_stale_ticks = max(2, math.ceil(cfg.imu.stale_ms / ms))
+        self.mcu_velocity = cfg.estimation.theta_velocity_source == "mcu"
         cut = cfg.estimation.theta_velocity_cutoff_hz
         self.diff_l = LowPassDifferentiator(cut)
         self.diff_r = LowPassDifferentiator(cut)
@@ -161,6 +162,7 @@ class Daemon:
         self._imu_stale = 0
         self._prev_theta: tuple[float, float] | None = None
         self._prev_smp_ns = 0
+        self._prev_rx_ns = 0
         self._last_deadline = 0
         self.theta_l = self.theta_r = 0.0
         self.dtheta_l = self.dtheta_r = 0.0
@@ -261,9 +263,12 @@ class Daemon:
             # The MCU samples the encoders when a command arrives, so the send time of the
             # command a state echoes dates the sample; receive times bunch up when frames
             # arrive together, and echo steps hide a late tick.
+            # Neither time is exact (a late MCU or a late tick shifts one of them), so the jump
+            # check takes the longest plausible gap, and at least one period.
             t_smp = js.cmd_sent_ns or js.rx_ns
             if self._prev_theta is not None and t_smp > self._prev_smp_ns:
-                jdt = (t_smp - self._prev_smp_ns) / 1e9
+                jdt = max(t_smp - self._prev_smp_ns, js.rx_ns - self._prev_rx_ns,
+                          self.period_ns) / 1e9
                 bad = (check_encoder_jump(self._prev_theta[0], th_l, jdt, "theta_l", s.limits)
                        or check_encoder_jump(self._prev_theta[1], th_r, jdt, "theta_r",
                                              s.limits))
@@ -271,8 +276,12 @@ class Daemon:
                     self.trip(bad[0], bad[1], now)
             self._prev_theta = (th_l, th_r)
             self._prev_smp_ns = t_smp
+            self._prev_rx_ns = js.rx_ns
             self.theta_l, self.theta_r = th_l, th_r
-            if math.isfinite(th_l) and math.isfinite(th_r):
+            if self.mcu_velocity:
+                self.dtheta_l = js.left.velocity_rad_s
+                self.dtheta_r = js.right.velocity_rad_s
+            elif math.isfinite(th_l) and math.isfinite(th_r):
                 self.dtheta_l = self.diff_l.update(th_l, t_smp)
                 self.dtheta_r = self.diff_r.update(th_r, t_smp)
             latency = js.rx_ns

@@ -271,8 +271,12 @@ class ThreadTickSource:
     def __init__(self, period_ns: int, on_tick: TickCallback, *, overrun_fault_count: int = 5,
                  on_fault: Callable[[int], None] | None = None,
                  clock: Callable[[], int] = time.monotonic_ns,
-                 fifo_priority: int | None = None, cpu: int | None = None) -> None:
+                 fifo_priority: int | None = None, cpu: int | None = None,
+                 spin_ns: int = 0) -> None:
+        if not 0 <= spin_ns < period_ns // 2:
+            raise ValueError(f"spin_ns must be 0..{period_ns // 2 - 1}, got {spin_ns}")
         self.period_ns = period_ns
+        self.spin_ns = spin_ns
         self.on_tick = on_tick
         self.on_fault = on_fault
         self.overrun_fault_count = overrun_fault_count
@@ -292,7 +296,9 @@ class ThreadTickSource:
         self.scheduler = DeadlineScheduler(self.period_ns, start, self.overrun_fault_count,
                                            self.on_fault)
         self._timer = TimerFd(nonblocking=False)
-        self._timer.arm(start, self.period_ns)
+        # With spin_ns, the timer fires that much before each deadline and the thread spins up
+        # to it: the wake is exact and the CPU and caches are warm when the tick starts.
+        self._timer.arm(start - self.spin_ns, self.period_ns)
         self._thread = threading.Thread(target=self._run, name="movexd-tick", daemon=True)
         self._thread.start()
         self._ready.wait(1.0)
@@ -313,6 +319,13 @@ class ThreadTickSource:
                     continue
                 return  # closed by stop()
             if n and not self._stop.is_set():
+                if self.spin_ns:
+                    due = sched.next_deadline_ns
+                    clock = self.clock
+                    now = clock()
+                    if now < due <= now + self.spin_ns:
+                        while clock() < due:
+                            pass
                 tick = sched.wake(self.clock())
                 if tick is not None:
                     self.on_tick(tick)

@@ -192,13 +192,19 @@ class Runtime:
         if handshake_error is not None:
             d.trip(FaultKind.HANDSHAKE, handshake_error, time.monotonic_ns())
 
-        # real time: memory locked for the process, FIFO for the tick thread only
-        self.grant = apply_realtime(fifo_priority=None, cpu=cfg.loop.cpu,
-                                    mlockall=cfg.loop.mlockall, whole_process=True)
+        # Real time: memory locked; every thread SCHED_FIFO a little below the tick thread.
+        # The helper threads must be real-time too: the tick needs the GIL, and a GIL holder
+        # preempted by some other process (SCHED_OTHER) would stall the tick for as long as
+        # that process runs (priority inversion through the GIL; seen here as 50 ms gaps and
+        # firmware command timeouts on a loaded host).
+        prio = cfg.loop.sched_fifo_priority
+        self.grant = apply_realtime(fifo_priority=None if prio is None else max(1, prio - 10),
+                                    cpu=cfg.loop.cpu, mlockall=cfg.loop.mlockall,
+                                    whole_process=True)
         self.tick_source = ThreadTickSource(
             cfg.loop.period_ns, d.tick, overrun_fault_count=cfg.loop.overrun_fault_count,
             on_fault=d.on_overrun_fault, fifo_priority=cfg.loop.sched_fifo_priority,
-            cpu=cfg.loop.cpu)
+            cpu=cfg.loop.cpu, spin_ns=cfg.loop.spin_us * 1000)
 
     def _start_sim(self, gait_t0: int) -> Any:
         from firmware_protocol.sim.gait import FourierGait

@@ -19,7 +19,8 @@ def test_sim_run_assists_and_exits_cleanly(tmp_path):
     assert p.returncode == 0, p.stderr + p.stdout
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("[")]
     assert len(lines) >= 3, p.stdout
-    assert any("mode=wop" in ln for ln in lines) and all("fault=none" in ln for ln in lines)
+    assert any("mode=wop" in ln for ln in lines), p.stdout + p.stderr
+    assert all("fault=none" in ln for ln in lines), p.stdout + p.stderr
     peak = max(float(re.search(r"peak\|tau\|=\s*([\d.]+)Nm", ln).group(1)) for ln in lines)
     assert 0.5 < peak <= 10.0  # assisting, and never above the configured torque limit
     summary = [ln for ln in p.stdout.splitlines() if ln.startswith("summary:")]

@@ -96,6 +96,8 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
 
     base = yaml.safe_load((REPO / "config" / "sim.yaml").read_text())
     base["loop"]["rate_hz"] = int(rate)
+    if os.environ.get("MOVEX_BENCH_SPIN_US"):
+        base["loop"]["spin_us"] = int(os.environ["MOVEX_BENCH_SPIN_US"])
     t0_ns = time.monotonic_ns()
     mcu, mcu_port = _start_sim(["stm32", "--uart", "pty", "--gait-t0-ns", str(t0_ns),
                                 "--cmd-timeout-ms", "50"])
