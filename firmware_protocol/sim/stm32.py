@@ -220,6 +220,11 @@ class Stm32Model:
         return self._rx_errors
 
     @property
+    def last_command_ns(self) -> int:
+        """When the command timeout was last reloaded (a fresh TORQUE_CMD while ARMED, or boot)."""
+        return self._last_feed_ns
+
+    @property
     def last_accepted_counter(self) -> int | None:
         return self._last_counter
 

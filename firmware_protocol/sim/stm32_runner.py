@@ -158,6 +158,26 @@ class Stm32SimRunner:
             self._send(result)
         return result
 
+    def status(self) -> dict[str, Any]:
+        """The board as an observer would see it now (the model is advanced to now first):
+        state, applied torque, faults, command timeout; plain JSON-able values."""
+        from ..codec import Param
+
+        with self.lock:
+            now = self._now()
+            out = self.model.tick(now)
+            m = self.model
+            tau_l, tau_r = m.applied_torque_nm
+            snap = {"t_ns": now, "state": m.state.name,
+                    "applied_torque_nm": [tau_l, tau_r],
+                    "first_fault": m.first_fault.name,
+                    "latched_faults": sorted(f.name for f in m.latched_faults),
+                    "last_command_ns": m.last_command_ns,
+                    "cmd_timeout_ms": m.config(Param.CMD_TIMEOUT_MS),
+                    "reset_cause": m.reset_cause.name, "rx_errors": m.rx_errors}
+        self._send(out)
+        return snap
+
     def start(self) -> Stm32SimRunner:
         self._thread = threading.Thread(target=self.run, name="stm32-sim", daemon=True)
         self._thread.start()
@@ -243,7 +263,29 @@ def _build_parser() -> argparse.ArgumentParser:
                         "descheduled; on a busy host this keeps the simulated one on time)")
     p.add_argument("--duration", type=float, default=None,
                    help="exit after this many seconds (default: run until SIGTERM)")
+    p.epilog = (p.epilog or "") + (
+        "\n\nstdin (when a pipe): a line 'status' is answered on stdout with one JSON line "
+        "(t_ns, state, applied_torque_nm, first_fault, latched_faults, last_command_ns, "
+        "cmd_timeout_ms, reset_cause, rx_errors); other lines get {\"error\": ...}.")
     return p
+
+
+def _serve_stdin(runner: Stm32SimRunner, out: Any = None) -> None:
+    """Answer 'status' lines on stdin with one JSON line each (the board seen from outside,
+    e.g. by a test that killed the host and watches the command timeout)."""
+    import json
+
+    out = out if out is not None else sys.stdout
+    for line in sys.stdin:
+        cmd = line.strip()
+        if not cmd:
+            continue
+        if cmd == "status":
+            reply: dict[str, Any] = runner.status()
+        else:
+            reply = {"error": f"unknown command {cmd!r}; allowed: status"}
+        out.write(json.dumps(reply) + "\n")
+        out.flush()
 
 
 def _open_pty_server() -> tuple[int, str, int]:
@@ -336,6 +378,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     print(announce, flush=True)
+    # only from a pipe: a background job reading its terminal would be stopped (SIGTTIN)
+    if sys.stdin is not None and not sys.stdin.closed and not sys.stdin.isatty():
+        threading.Thread(target=_serve_stdin, args=(runner,), name="stm32-sim-stdin",
+                         daemon=True).start()
     if args.duration is not None:
         threading.Timer(args.duration, runner._stop.set).start()
     try:
