@@ -15,6 +15,7 @@ import resource
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -52,9 +53,14 @@ class SimHardware:
     stm32: Any
     imu: Any | None
     imu_port: str | None
+    # Daemon.post, set once the daemon exists: the test hook ``stall`` runs in the tick thread
+    post: Callable[[Callable[[], Any]], Any] | None = None
 
     def inject(self, kind: str) -> str:
         from firmware_protocol.sim.stm32_runner import parse_injection
+
+        if kind.partition("=")[0] == "stall":
+            return self._stall(kind)
 
         if kind.partition("=")[0] in IMU_INJECTIONS:
             if self.imu is None:
@@ -75,6 +81,32 @@ class SimHardware:
         except ValueError as e:
             raise ControlRefused(f"{e}; IMU kinds: {', '.join(IMU_INJECTIONS)}") from None
         self.stm32.call(lambda m, now: inj.apply(m, now))
+        return kind
+
+    def _stall(self, kind: str) -> str:
+        """Test hook (not a simulator fault, so not in the help): ``stall=MS[:N]`` makes each
+        of the next N ticks (default 1) sleep MS ms in the tick thread, the CPU starvation a
+        test needs to see loop overruns and the overrun fault."""
+        arg = kind.partition("=")[2]
+        ms_text, _, n_text = arg.partition(":")
+        try:
+            ms, n = float(ms_text), int(n_text or 1)
+        except ValueError:
+            ms = n = -1
+        if not (0 < ms <= 1000 and 1 <= n <= 1000):
+            raise ControlRefused(f"stall={arg!r}: expected stall=MS[:N] with 0 < MS <= 1000 "
+                                 "and 1 <= N <= 1000")
+        post = self.post
+        if post is None:
+            raise ControlRefused("stall needs the running daemon")
+        left = [n]
+
+        def sleep_once() -> None:
+            time.sleep(ms / 1000.0)
+            left[0] -= 1
+            if left[0] > 0:
+                post(sleep_once)  # runs at the next tick (Daemon.post)
+        post(sleep_once)
         return kind
 
     def stop(self) -> None:
@@ -191,6 +223,8 @@ class Runtime:
                                  log=get_logger("tick"), bench=bench)
         if handshake_error is not None:
             d.trip(FaultKind.HANDSHAKE, handshake_error, time.monotonic_ns())
+        if self.sim is not None:
+            self.sim.post = d.post
 
         # real time: memory locked for the process, FIFO for the tick thread only
         self.grant = apply_realtime(fifo_priority=None, cpu=cfg.loop.cpu,
