@@ -63,6 +63,12 @@ FLAG_CROSSFADE = 32
 # How long after an ARM reply a STATUS may still show the MCU as IDLE (it is sent at 50 Hz).
 _STATUS_GRACE_NS = 60_000_000
 _RECENT = 2000  # telemetry samples kept for `movexctl monitor`
+# Corrupted frames from the MCU: the firmware's own rule for the other direction (RX_ERRORS:
+# 8 bad frames within 100 ms). Counted every _LINK_EVERY ticks (the client's health view
+# costs ~8 µs, too much for every tick).
+_LINK_ERRORS = 8
+_LINK_WINDOW_NS = 100_000_000
+_LINK_EVERY = 10
 
 
 @dataclass
@@ -173,6 +179,8 @@ class Daemon:
         self.ticks = 0
         self.sent = 0
         self.fault_log: list[dict[str, Any]] = []
+        self._link_errs: deque[tuple[int, int]] = deque()  # (t_ns, corrupted frames so far)
+        self._mcu_cleared_ns = 0  # receive time of the MCU's last CLEAR reply
 
     # ------------------------------------------------------------------ requests to the tick
     def post(self, fn: Callable[[], Any]) -> concurrent.futures.Future[Any]:
@@ -190,7 +198,9 @@ class Daemon:
 
     def _drain_inbox(self) -> None:
         inbox = self.inbox
-        while inbox:
+        # only what was posted before this tick: a request posted from a request runs at the
+        # next tick, as post() promises, instead of looping inside this one
+        for _ in range(len(inbox)):
             fn, fut = inbox.popleft()
             try:
                 fut.set_result(fn())
@@ -215,6 +225,20 @@ class Daemon:
                   f"(limit loop.overrun_fault_count={self.cfg.loop.overrun_fault_count})",
                   self.clock())
 
+    def _check_link(self, now: int) -> None:
+        h = self.client.health
+        errs = h.decode_errors + h.transport_bad_frames
+        w = self._link_errs
+        w.append((now, errs))
+        while len(w) > 1 and now - w[1][0] >= _LINK_WINDOW_NS:
+            w.popleft()
+        n = errs - w[0][1]
+        if n >= _LINK_ERRORS and self.safety.fault is None:
+            self.trip(FaultKind.LINK, f"{n} corrupted frames from the MCU within "
+                      f"{(now - w[0][0]) / 1e6:.0f} ms (tolerance {_LINK_ERRORS - 1} per "
+                      f"{_LINK_WINDOW_NS // 1_000_000} ms)", now)
+            w.clear()
+
     # ------------------------------------------------------------------ the tick
     def tick(self, tick: Tick) -> None:
         now = tick.now_ns
@@ -229,17 +253,25 @@ class Daemon:
         # --- MCU state
         st = c.status
         if st is not self._last_status and st is not None:
+            prev = self._last_status
             self._last_status = st
             if st.state == State.FAULT:
-                if s.fault is None:
+                # a STATUS received before the MCU's CLEAR reply predates the CLEAR
+                if s.fault is None and st.rx_ns > self._mcu_cleared_ns:
                     self.trip(FaultKind.MCU_FAULT, f"MCU latched {st.first_fault.name} "
                               f"(active {[f.name for f in st.active_faults]})", now)
                 self.mcu_armed = False
             elif self.mcu_armed and st.state != State.ARMED and \
                     st.rx_ns > self.mcu_armed_ns + _STATUS_GRACE_NS:
                 self.mcu_armed = False
-                self.trip(FaultKind.MCU_FAULT, f"MCU left ARMED unexpectedly (state "
-                          f"{State(st.state).name})", now)
+                # STATUS comes first after a boot, before the TIME_SYNC that tells the client;
+                # a counter restarted at 0 names the reset now instead of a vaguer fault
+                if st.counter == 0 and prev is not None and prev.counter != 255:
+                    self.trip(FaultKind.MCU_RESET, "MCU reset detected (STATUS counter "
+                              f"restarted, state {State(st.state).name})", now)
+                else:
+                    self.trip(FaultKind.MCU_FAULT, f"MCU left ARMED unexpectedly (state "
+                              f"{State(st.state).name})", now)
         if self.handshake_seen and not c.handshake_ok:
             self.handshake_seen = False
             self.mcu_armed = False
@@ -248,9 +280,13 @@ class Daemon:
             self.trip(FaultKind.MCU_RESET, f"MCU reset detected (reset cause {cause}); "
                       "handshake lost", now)
 
+        if self.ticks % _LINK_EVERY == 0:
+            self._check_link(now)
+
         # --- joint state
         js = c.joint_states
         latency = -1
+        jump: tuple[FaultKind, str] | None = None
         if js is not self._last_js and js is not None:
             self._last_js = js
             self._js_stale = 0
@@ -264,11 +300,9 @@ class Daemon:
             t_smp = js.cmd_sent_ns or js.rx_ns
             if self._prev_theta is not None and t_smp > self._prev_smp_ns:
                 jdt = (t_smp - self._prev_smp_ns) / 1e9
-                bad = (check_encoder_jump(self._prev_theta[0], th_l, jdt, "theta_l", s.limits)
-                       or check_encoder_jump(self._prev_theta[1], th_r, jdt, "theta_r",
-                                             s.limits))
-                if bad is not None:
-                    self.trip(bad[0], bad[1], now)
+                jump = (check_encoder_jump(self._prev_theta[0], th_l, jdt, "theta_l", s.limits)
+                        or check_encoder_jump(self._prev_theta[1], th_r, jdt, "theta_r",
+                                              s.limits))
             self._prev_theta = (th_l, th_r)
             self._prev_smp_ns = t_smp
             self.theta_l, self.theta_r = th_l, th_r
@@ -282,6 +316,10 @@ class Daemon:
             bad = check_joint_state(self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r,
                                     0 if self._js_stale < self.joint_stale_ticks
                                     else self._js_stale * self.period_ns, s.limits)
+            # a reading out of range (or not finite) also looks like a jump: name that cause
+            # first; the jump names an in-range step better than the filtered velocity does
+            if jump is not None and (bad is None or bad[0] is FaultKind.VELOCITY):
+                bad = jump
             if bad is not None:
                 self.trip(bad[0], bad[1], now)
 
@@ -400,6 +438,7 @@ class Daemon:
         s = self.safety
         c = self.client
         st = c.status
+        mcu_cleared_ns = 0
         if st is not None and st.state == State.FAULT:
             try:
                 reply = await asyncio.wait_for(asyncio.wrap_future(c.submit(Op.CLEAR)), 1.0)
@@ -408,6 +447,7 @@ class Daemon:
             if reply.result != Result.OK:
                 raise Refused(f"the MCU refused CLEAR: {Result(reply.result).name} "
                               "(the cause is still present)")
+            mcu_cleared_ns = reply.rx_ns
         if not c.handshake_ok:
             await self.handshake()
         if self._js_stale >= self.joint_stale_ticks:
@@ -415,7 +455,12 @@ class Daemon:
                           "check the link to the motor board")
         if self.scheduler is not None:
             self.scheduler.reset_fault()
-        cleared = await self.run_in_tick(s.clear)
+
+        def do_clear() -> Any:
+            if mcu_cleared_ns:
+                self._mcu_cleared_ns = mcu_cleared_ns
+            return s.clear()
+        cleared = await self.run_in_tick(do_clear)
         return {"cleared": None if cleared is None else
                 {"kind": cleared.kind.value, "detail": cleared.detail}}
 
