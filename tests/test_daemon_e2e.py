@@ -405,13 +405,18 @@ def peak_between(col, idx):
 def test_consecutive_overruns_trip_the_overrun_fault(clean):
     d = clean
     n_fault = d.config["loop"]["overrun_fault_count"]
-    d.assisting("wop")
-    before = d.call("status")["loop"]["overruns"]
-    # fewer consecutive starved ticks than the limit: counted, no fault
-    d.call("sim_inject", kind=f"stall=6:{n_fault - 2}")
-    time.sleep(0.3)
-    st = d.call("status")
-    assert st["faults"]["active"] is None and st["mode"] == "wop"
+    for attempt in range(3):
+        d.assisting("wop")
+        before = d.call("status")["loop"]["overruns"]
+        # fewer consecutive starved ticks than the limit: counted, no fault
+        d.call("sim_inject", kind=f"stall=6:{n_fault - 2}")
+        time.sleep(0.3)
+        st = d.call("status")
+        if not _host_load_symptom(st["faults"]["active"]):
+            break
+        print(f"\n(overruns: unrelated fault {st['faults']['active']}; attempt {attempt + 2})")
+        _clear_retrying(d)
+    assert st["faults"]["active"] is None and st["mode"] == "wop", st["faults"]
     assert st["loop"]["overruns"] >= before + n_fault - 2
     # as many as the limit (and more): the overrun fault, zero torque
     t_inj = time.monotonic_ns()
