@@ -12,6 +12,7 @@ thread waking 2000 times a second would cost it wake-ups and GIL hand-offs for n
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -24,7 +25,7 @@ from typing import Any
 from ..codec import Fault, ResetCause
 from ..transport.base import Transport, TransportClosed
 from .gait import FourierGait, StillStance, TrajectorySource
-from .stm32 import Stm32Model
+from .stm32 import Frame, Stm32Model
 
 MAX_WAIT_S = 0.05
 
@@ -158,6 +159,19 @@ class Stm32SimRunner:
             self._send(result)
         return result
 
+    def snapshot(self) -> dict[str, Any]:
+        """The board as a bench would see it now (the model is advanced to now first)."""
+        with self.lock:
+            now = self._now()
+            out = self.model.tick(now)
+            m = self.model
+            tl, tr = m.applied_torque_nm
+            snap = {"state": m.state.name, "applied_torque_nm": [tl, tr],
+                    "first_fault": m.first_fault.name, "mcu_time_us": m.mcu_time_us(now),
+                    "t_ns": now}
+        self._send(out)
+        return snap
+
     def start(self) -> Stm32SimRunner:
         self._thread = threading.Thread(target=self.run, name="stm32-sim", daemon=True)
         self._thread.start()
@@ -217,7 +231,9 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="movex-sim stm32",
         description="Simulated STM32 motor board on a UART, a CAN bus or an emulated slcan "
                     "adapter. With 'pty', the first stdout line is the device path to open.",
-        epilog="fault injections (--inject KIND[=ARG]@SECONDS, repeatable):\n" + kinds,
+        epilog="fault injections (--inject KIND[=ARG]@SECONDS, repeatable):\n" + kinds
+        + "\n\nstdin, one JSON line answered per line: 'status' (state, applied torque, first "
+          "fault, MCU time) and 'inject KIND[=ARG]' (at once).",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     link = p.add_mutually_exclusive_group(required=True)
     link.add_argument("--uart", metavar="PORT|pty", help="serve UART framing on a serial port, "
@@ -244,6 +260,44 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None,
                    help="exit after this many seconds (default: run until SIGTERM)")
     return p
+
+
+def stdin_commands(runner: Stm32SimRunner, lines: Iterable[str],
+                   reply: Callable[[str], None]) -> None:
+    """The bench's stdin channel, one JSON line answered per command line:
+
+        status               {"state", "applied_torque_nm": [l, r], "first_fault",
+                              "mcu_time_us", "t_ns"}
+        inject KIND[=ARG]    apply an injection now (kinds as --inject): {"injected", "t_ns"}
+
+    t_ns is time.monotonic_ns() on this host when the command took effect (one clock for every
+    process here), so a harness can time the daemon's reaction from its telemetry.
+    """
+    for line in lines:
+        words = line.split()
+        if not words:
+            continue
+        verb = words[0].lower()
+        try:
+            if verb == "status" and len(words) == 1:
+                out: dict[str, Any] = runner.snapshot()
+            elif verb == "inject" and len(words) == 2:
+                inj = parse_injection(words[1].partition("@")[0])
+                at: list[int] = []
+
+                def apply(m: Stm32Model, now: int, inj: Injection = inj,
+                          at: list[int] = at) -> list[Frame]:
+                    at.append(now)
+                    return inj.apply(m, now)
+
+                runner.call(apply)
+                out = {"injected": words[1], "t_ns": at[0]}
+            else:
+                out = {"error": f"unknown command {line.strip()!r}; expected 'status' or "
+                                "'inject KIND[=ARG]'"}
+        except ValueError as e:
+            out = {"error": str(e)}
+        reply(json.dumps(out))
 
 
 def _open_pty_server() -> tuple[int, str, int]:
@@ -336,6 +390,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     print(announce, flush=True)
+
+    def _reply(text: str) -> None:
+        print(text, flush=True)
+
+    threading.Thread(target=stdin_commands, args=(runner, sys.stdin, _reply), daemon=True,
+                     name="stm32-sim-stdin").start()
     if args.duration is not None:
         threading.Timer(args.duration, runner._stop.set).start()
     try:
