@@ -248,8 +248,11 @@ class Runtime:
         try:
             if link.kind == "uart":
                 return UartTransport.open(link.uart.port, link.uart.baud)
+            # slcan: no 2 s sleep after opening (CanTransport's default) and python-can's driver
+            # with chunked reads: its stock byte-per-call reader cannot keep up with 500 Hz
             return CanTransport(interface=link.can.interface, channel=link.can.channel,
-                                bitrate=link.can.bitrate)
+                                bitrate=link.can.bitrate,
+                                slcan_chunked=link.can.interface == "slcan")
         except Exception as e:  # python-can and pyserial raise many kinds
             where = (f"UART {link.uart.port} at {link.uart.baud} baud" if link.kind == "uart"
                      else f"CAN {link.can.interface}:{link.can.channel}")
