@@ -63,6 +63,11 @@ FLAG_CROSSFADE = 32
 # How long after an ARM reply a STATUS may still show the MCU as IDLE (it is sent at 50 Hz).
 _STATUS_GRACE_NS = 60_000_000
 _RECENT = 2000  # telemetry samples kept for `movexctl monitor`
+# A LINK fault: this many frames rejected (bad CRC, length, id) within the window, as the
+# firmware's own RX_ERRORS rule for what it receives; counts are sampled every ~10 ms.
+LINK_BAD_FRAMES = 8
+LINK_WINDOW_MS = 100
+_LINK_CHECK_MS = 10
 
 
 @dataclass
@@ -147,6 +152,9 @@ class Daemon:
         cut = cfg.estimation.theta_velocity_cutoff_hz
         self.diff_l = LowPassDifferentiator(cut)
         self.diff_r = LowPassDifferentiator(cut)
+        self._link_check_ticks = max(1, round(_LINK_CHECK_MS / ms))
+        self._bad_frames: deque[int] = deque(
+            maxlen=max(2, math.ceil(LINK_WINDOW_MS / (self._link_check_ticks * ms)) + 1))
         self.scheduler: DeadlineScheduler | None = None
         self.inbox: deque[tuple[Callable[[], Any], concurrent.futures.Future[Any]]] = deque()
         self.recent: deque[tuple[Any, ...]] = deque(maxlen=_RECENT)
@@ -154,6 +162,7 @@ class Daemon:
         self.mcu_armed = False
         self.mcu_armed_ns = 0
         self.handshake_seen = client.handshake_ok
+        self._reset_wait = 0
         self._last_js = client.joint_states
         self._last_status = client.status
         self._js_stale = 0
@@ -226,7 +235,21 @@ class Daemon:
             self.period_s
         self._last_deadline = tick.deadline_ns
 
-        # --- MCU state
+        # --- MCU state. A reboot first: its STATUS then shows IDLE, and the cause is the reset.
+        if self.handshake_seen and not c.handshake_ok:
+            # Heartbeats only from now (zero on the wire); latch once the VERSION the rebooted
+            # MCU sends right after the TIME_SYNC that revealed the reboot names the cause.
+            self.mcu_armed = False
+            ident, sync = c.identity, c.mcu_time
+            fresh = ident is not None and sync is not None and ident.rx_ns >= sync[1]
+            if fresh or self._reset_wait >= 2:
+                self.handshake_seen = False
+                self._reset_wait = 0
+                cause = ident.reset_cause.name if fresh and ident else "not reported yet"
+                self.trip(FaultKind.MCU_RESET, f"MCU reset detected (reset cause {cause}); "
+                          "handshake lost", now)
+            else:
+                self._reset_wait += 1
         st = c.status
         if st is not self._last_status and st is not None:
             self._last_status = st
@@ -240,17 +263,11 @@ class Daemon:
                 self.mcu_armed = False
                 self.trip(FaultKind.MCU_FAULT, f"MCU left ARMED unexpectedly (state "
                           f"{State(st.state).name})", now)
-        if self.handshake_seen and not c.handshake_ok:
-            self.handshake_seen = False
-            self.mcu_armed = False
-            ident = c.identity
-            cause = ident.reset_cause.name if ident is not None else "unknown"
-            self.trip(FaultKind.MCU_RESET, f"MCU reset detected (reset cause {cause}); "
-                      "handshake lost", now)
 
         # --- joint state
         js = c.joint_states
         latency = -1
+        jump = None
         if js is not self._last_js and js is not None:
             self._last_js = js
             self._js_stale = 0
@@ -267,8 +284,7 @@ class Daemon:
                 bad = (check_encoder_jump(self._prev_theta[0], th_l, jdt, "theta_l", s.limits)
                        or check_encoder_jump(self._prev_theta[1], th_r, jdt, "theta_r",
                                              s.limits))
-                if bad is not None:
-                    self.trip(bad[0], bad[1], now)
+                jump = bad  # judged after the range check: an angle outside it is a ROM fault
             self._prev_theta = (th_l, th_r)
             self._prev_smp_ns = t_smp
             self.theta_l, self.theta_r = th_l, th_r
@@ -281,9 +297,19 @@ class Daemon:
         if s.fault is None:
             bad = check_joint_state(self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r,
                                     0 if self._js_stale < self.joint_stale_ticks
-                                    else self._js_stale * self.period_ns, s.limits)
+                                    else self._js_stale * self.period_ns, s.limits) or jump
             if bad is not None:
                 self.trip(bad[0], bad[1], now)
+        # --- link integrity: a burst of corrupted frames (the MCU's RX_ERRORS rule, mirrored)
+        if self.ticks % self._link_check_ticks == 0:
+            h = c.health
+            hist = self._bad_frames
+            hist.append(h.decode_errors + h.transport_bad_frames)
+            n_bad = hist[-1] - hist[0]
+            if n_bad >= LINK_BAD_FRAMES and s.fault is None:
+                self.trip(FaultKind.LINK, f"{n_bad} corrupted frames from the MCU within "
+                          f"{LINK_WINDOW_MS} ms (limit {LINK_BAD_FRAMES}; link "
+                          f"{c.transport.name})", now)
 
         # --- IMU
         imu_valid = False
