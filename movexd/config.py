@@ -486,6 +486,9 @@ def load_config(path: str | Path, *, check_files: bool = True) -> Config:
     except OSError as e:
         raise ConfigError(str(p), [ConfigIssue("<file>", str(p),
                                                f"a readable file ({e.strerror})")]) from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(str(p), [ConfigIssue("<file>", f"byte {e.start}",
+                                               "UTF-8 text (this is not)")]) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -144,6 +144,8 @@ def load_controller(path: str | Path) -> ControllerSpec:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as e:
         raise ControllerFileError(p, "<file>", f"cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise ControllerFileError(p, "<file>", f"not UTF-8 text (byte {e.start})") from None
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:
