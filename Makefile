@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv test lint clean install demo bench
+.PHONY: venv test lint clean install demo bench faults soak
 
 venv: $(STAMP)
 
@@ -32,6 +32,15 @@ bench: $(STAMP)
 	@test -x .venv/osl/bin/python || $(PY) tools/bench/run.py --setup-osl || \
 	  echo "opensourceleg could not be installed: its row will say so"
 	$(PY) tools/bench/run.py --seconds $(BENCH_S)
+
+# The fault-injection matrix on every available link, as deployed (tools/faults/run.py).
+faults: $(STAMP)
+	$(PY) tools/faults/run.py
+
+# PHI at 500 Hz on the simulators for SOAK_S seconds with LOA/mode changes and a fault a minute.
+SOAK_S ?= 600
+soak: $(STAMP)
+	$(PY) tools/soak/run.py --seconds $(SOAK_S)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check movexd firmware_protocol tools tests
