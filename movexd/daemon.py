@@ -161,6 +161,8 @@ class Daemon:
         self.mcu_armed = False
         self.mcu_armed_ns = 0
         self.handshake_seen = client.handshake_ok
+        self._reset_wait = 0
+        self._reset_suspect_ns = 0
         self._last_js = client.joint_states
         self._last_status = client.status
         self._js_stale = 0
@@ -252,7 +254,23 @@ class Daemon:
             self.period_s
         self._last_deadline = tick.deadline_ns
 
-        # --- MCU state
+        # --- MCU state. A reboot first: its STATUS then shows IDLE, and the cause is the reset.
+        if (self.handshake_seen and not c.handshake_ok) or self._reset_suspect_ns:
+            # Heartbeats only from now (zero on the wire); latch once the VERSION the rebooted
+            # MCU sends right after the TIME_SYNC that revealed the reboot names the cause.
+            self.mcu_armed = False
+            ident, sync = c.identity, c.mcu_time
+            since = max(sync[1] if sync is not None else 0, self._reset_suspect_ns)
+            fresh = ident is not None and ident.rx_ns >= since and since > 0
+            if fresh or self._reset_wait >= 2:
+                self.handshake_seen = False
+                self._reset_wait = 0
+                self._reset_suspect_ns = 0
+                cause = ident.reset_cause.name if fresh and ident else "not reported yet"
+                self.trip(FaultKind.MCU_RESET, f"MCU reset detected (reset cause {cause}); "
+                          "handshake lost", now)
+            else:
+                self._reset_wait += 1
         st = c.status
         if st is not self._last_status and st is not None:
             prev = self._last_status
@@ -267,20 +285,12 @@ class Daemon:
                     st.rx_ns > self.mcu_armed_ns + _STATUS_GRACE_NS:
                 self.mcu_armed = False
                 # STATUS comes first after a boot, before the TIME_SYNC that tells the client;
-                # a counter restarted at 0 names the reset now instead of a vaguer fault
+                # a counter restarted at 0 means a reset: the block above names its cause
                 if st.counter == 0 and prev is not None and prev.counter != 255:
-                    self.trip(FaultKind.MCU_RESET, "MCU reset detected (STATUS counter "
-                              f"restarted, state {State(st.state).name})", now)
+                    self._reset_suspect_ns = st.rx_ns
                 else:
                     self.trip(FaultKind.MCU_FAULT, f"MCU left ARMED unexpectedly (state "
                               f"{State(st.state).name})", now)
-        if self.handshake_seen and not c.handshake_ok:
-            self.handshake_seen = False
-            self.mcu_armed = False
-            ident = c.identity
-            cause = ident.reset_cause.name if ident is not None else "unknown"
-            self.trip(FaultKind.MCU_RESET, f"MCU reset detected (reset cause {cause}); "
-                      "handshake lost", now)
 
         if self.ticks % _LINK_EVERY == 0:
             self._check_link(now)

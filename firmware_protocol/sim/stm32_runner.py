@@ -12,6 +12,7 @@ thread waking 2000 times a second would cost it wake-ups and GIL hand-offs for n
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -24,7 +25,7 @@ from typing import Any
 from ..codec import Fault, ResetCause
 from ..transport.base import Transport, TransportClosed
 from .gait import FourierGait, StillStance, TrajectorySource
-from .stm32 import Stm32Model
+from .stm32 import Frame, Stm32Model
 
 MAX_WAIT_S = 0.05
 
@@ -160,7 +161,7 @@ class Stm32SimRunner:
 
     def status(self) -> dict[str, Any]:
         """The board as an observer would see it now (the model is advanced to now first):
-        state, applied torque, faults, command timeout; plain JSON-able values."""
+        state, applied torque, faults, command timeout, MCU time; plain JSON-able values."""
         from ..codec import Param
 
         with self.lock:
@@ -174,9 +175,12 @@ class Stm32SimRunner:
                     "latched_faults": sorted(f.name for f in m.latched_faults),
                     "last_command_ns": m.last_command_ns,
                     "cmd_timeout_ms": m.config(Param.CMD_TIMEOUT_MS),
-                    "reset_cause": m.reset_cause.name, "rx_errors": m.rx_errors}
+                    "reset_cause": m.reset_cause.name, "rx_errors": m.rx_errors,
+                    "mcu_time_us": m.mcu_time_us(now)}
         self._send(out)
         return snap
+
+    snapshot = status  # the bench's name for it
 
     def start(self) -> Stm32SimRunner:
         self._thread = threading.Thread(target=self.run, name="stm32-sim", daemon=True)
@@ -237,7 +241,9 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="movex-sim stm32",
         description="Simulated STM32 motor board on a UART, a CAN bus or an emulated slcan "
                     "adapter. With 'pty', the first stdout line is the device path to open.",
-        epilog="fault injections (--inject KIND[=ARG]@SECONDS, repeatable):\n" + kinds,
+        epilog="fault injections (--inject KIND[=ARG]@SECONDS, repeatable):\n" + kinds
+        + "\n\nstdin, one JSON line answered per line: 'status' (state, applied torque, first "
+          "fault, MCU time) and 'inject KIND[=ARG]' (at once).",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     link = p.add_mutually_exclusive_group(required=True)
     link.add_argument("--uart", metavar="PORT|pty", help="serve UART framing on a serial port, "
@@ -270,22 +276,42 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _serve_stdin(runner: Stm32SimRunner, out: Any = None) -> None:
-    """Answer 'status' lines on stdin with one JSON line each (the board seen from outside,
-    e.g. by a test that killed the host and watches the command timeout)."""
-    import json
+def stdin_commands(runner: Stm32SimRunner, lines: Iterable[str],
+                   reply: Callable[[str], None]) -> None:
+    """The bench's stdin channel, one JSON line answered per command line:
 
-    out = out if out is not None else sys.stdout
-    for line in sys.stdin:
-        cmd = line.strip()
-        if not cmd:
+        status               {"state", "applied_torque_nm": [l, r], "first_fault",
+                              "mcu_time_us", "t_ns"}
+        inject KIND[=ARG]    apply an injection now (kinds as --inject): {"injected", "t_ns"}
+
+    t_ns is time.monotonic_ns() on this host when the command took effect (one clock for every
+    process here), so a harness can time the daemon's reaction from its telemetry.
+    """
+    for line in lines:
+        words = line.split()
+        if not words:
             continue
-        if cmd == "status":
-            reply: dict[str, Any] = runner.status()
-        else:
-            reply = {"error": f"unknown command {cmd!r}; allowed: status"}
-        out.write(json.dumps(reply) + "\n")
-        out.flush()
+        verb = words[0].lower()
+        try:
+            if verb == "status" and len(words) == 1:
+                out: dict[str, Any] = runner.snapshot()
+            elif verb == "inject" and len(words) == 2:
+                inj = parse_injection(words[1].partition("@")[0])
+                at: list[int] = []
+
+                def apply(m: Stm32Model, now: int, inj: Injection = inj,
+                          at: list[int] = at) -> list[Frame]:
+                    at.append(now)
+                    return inj.apply(m, now)
+
+                runner.call(apply)
+                out = {"injected": words[1], "t_ns": at[0]}
+            else:
+                out = {"error": f"unknown command {line.strip()!r}; expected 'status' or "
+                                "'inject KIND[=ARG]'"}
+        except ValueError as e:
+            out = {"error": str(e)}
+        reply(json.dumps(out))
 
 
 def _open_pty_server() -> tuple[int, str, int]:
@@ -378,10 +404,14 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     print(announce, flush=True)
+
+    def _reply(text: str) -> None:
+        print(text, flush=True)
+
     # only from a pipe: a background job reading its terminal would be stopped (SIGTTIN)
     if sys.stdin is not None and not sys.stdin.closed and not sys.stdin.isatty():
-        threading.Thread(target=_serve_stdin, args=(runner,), name="stm32-sim-stdin",
-                         daemon=True).start()
+        threading.Thread(target=stdin_commands, args=(runner, sys.stdin, _reply), daemon=True,
+                         name="stm32-sim-stdin").start()
     if args.duration is not None:
         threading.Timer(args.duration, runner._stop.set).start()
     try:
