@@ -50,10 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print a status line every S seconds (default 1 with --sim, else off)")
     p.add_argument("--sim-mode", choices=("off", "zero", "wop", "phi"), default="off",
                    help="with --sim: arm and enter this mode once up (the demo uses phi)")
+    p.add_argument("--sim-still", action="store_true",
+                   help="with --sim: the simulated subject stands still and upright (for "
+                        "`movexctl calibrate`); default: walking")
     p.add_argument("--sim-inject", action="append", default=[], metavar="KIND[=ARG]@S",
                    help="with --sim: inject a simulator fault S seconds after start "
                         "(STM32 kinds as in `movex-sim stm32 --help`; imu-stop, imu-resume, "
-                        "imu-nan, imu-invalid, imu-corrupt)")
+                        "imu-nan, imu-invalid, imu-corrupt; stall=MS blocks the tick thread MS ms)")
     p.add_argument("--bench-json", type=Path, default=None,
                    help=argparse.SUPPRESS)  # per-tick timings for `make bench`
     p.add_argument("--version", action="version", version=f"movexd {__version__}")

@@ -210,6 +210,23 @@ def apply_realtime(*, fifo_priority: int | None, cpu: int | None, mlockall: bool
     return g
 
 
+def timeshare(tid: int = 0) -> bool:
+    """Move thread ``tid`` (0: the caller) to SCHED_OTHER if it runs SCHED_FIFO or SCHED_RR.
+
+    A process started real-time (systemd's CPUSchedulingPolicy=fifo, chrt) passes its policy
+    to every thread it creates; only the tick thread should keep it. True if it was changed.
+    Lowering one's own policy is always permitted.
+    """
+    try:
+        policy = os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+        if policy not in (os.SCHED_FIFO, os.SCHED_RR):
+            return False
+        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 # --- tick sources --------------------------------------------------------------------------
 
 TickCallback = Callable[[Tick], None]

@@ -14,6 +14,7 @@ import os
 import resource
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ from .daemon import BenchRecorder, Daemon, load_calibration
 from .imu import ImuError, MountingCalibration
 from .logging import configure as configure_logging
 from .logging import get_logger
-from .loop import ThreadTickSource, apply_realtime
+from .loop import ThreadTickSource, apply_realtime, timeshare
 from .safety import FaultKind
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
@@ -52,10 +53,23 @@ class SimHardware:
     stm32: Any
     imu: Any | None
     imu_port: str | None
+    post: Any = None  # Daemon.post, for stall=MS (set once the daemon exists)
 
     def inject(self, kind: str) -> str:
         from firmware_protocol.sim.stm32_runner import parse_injection
 
+        if kind.partition("=")[0] == "stall":
+            # A hung control loop, as systemd's watchdog must see it: the tick thread sleeps.
+            try:
+                ms = float(kind.partition("=")[2])
+            except ValueError:
+                ms = math.nan
+            if not 0 < ms <= 10_000:
+                raise ControlRefused(f"{kind!r}: stall=MS needs MS in (0, 10000] ms")
+            if self.post is None:
+                raise ControlRefused("stall: the control loop is not running yet")
+            self.post(lambda: time.sleep(ms / 1000))
+            return kind
         if kind.partition("=")[0] in IMU_INJECTIONS:
             if self.imu is None:
                 raise ControlRefused("no simulated IMU in this configuration")
@@ -118,6 +132,8 @@ class Runtime:
         self.started_ns = time.monotonic_ns()
         self.exit_code = 0
         self.grant: Any = None
+        self._ready_sent = False
+        self._not_ready_logged = False
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -138,8 +154,9 @@ class Runtime:
         if args.sim:
             transport = self._start_sim(gait_t0)
         else:
-            if args.sim_inject or args.sim_mode != "off":
-                raise StartupError("--sim-inject and --sim-mode need --sim", exit_code=2)
+            if args.sim_inject or args.sim_mode != "off" or args.sim_still:
+                raise StartupError("--sim-inject, --sim-mode and --sim-still need --sim",
+                                   exit_code=2)
             transport = self._open_link()
         self.client = client = Stm32Client(transport).start()
         handshake_error = None
@@ -189,6 +206,8 @@ class Runtime:
         self.daemon = d = Daemon(cfg, client, specs, imu_reader=imu_reader, imu_error=imu_error,
                                  calibration=cal, telemetry=self.telemetry,
                                  log=get_logger("tick"), bench=bench)
+        if self.sim is not None:
+            self.sim.post = d.post
         if handshake_error is not None:
             d.trip(FaultKind.HANDSHAKE, handshake_error, time.monotonic_ns())
 
@@ -201,7 +220,7 @@ class Runtime:
             cpu=cfg.loop.cpu)
 
     def _start_sim(self, gait_t0: int) -> Any:
-        from firmware_protocol.sim.gait import FourierGait
+        from firmware_protocol.sim.gait import FourierGait, StillStance
         from firmware_protocol.sim.stm32 import Stm32Model
         from firmware_protocol.sim.stm32_runner import Stm32SimRunner, parse_injection
         from firmware_protocol.transport.can import CanTransport
@@ -213,7 +232,7 @@ class Runtime:
         stm32_inj, imu_inj = [], []
         for text in args.sim_inject:
             kind = text.partition("@")[0]
-            if kind.partition("=")[0] in IMU_INJECTIONS:
+            if kind.partition("=")[0] in (*IMU_INJECTIONS, "stall"):
                 at = text.partition("@")[2]
                 try:
                     imu_inj.append((float(at or 0.0), kind))
@@ -225,7 +244,7 @@ class Runtime:
                     stm32_inj.append(parse_injection(text))
                 except ValueError as e:
                     raise StartupError(f"--sim-inject: {e}", exit_code=2) from None
-        gait = FourierGait()
+        gait = StillStance() if args.sim_still else FourierGait()
         channel = cfg.link.can.channel
         model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=gait, trajectory_t0_ns=gait_t0)
         runner = Stm32SimRunner(CanTransport(interface="virtual", channel=channel), model,
@@ -303,13 +322,20 @@ class Runtime:
         if self.server.group_warning:
             self.log.warning("control_group", note=self.server.group_warning)
         d.scheduler = self.tick_source.start()
+        # Only the tick runs real-time: the asyncio thread, link and IMU readers, telemetry
+        # and the simulators drop a FIFO policy inherited from a real-time start (systemd).
+        # (all tasks: numpy's BLAS starts threads that threading does not list)
+        tick_ids = {t.native_id for t in threading.enumerate() if t.name == "movexd-tick"}
+        timeshared = sum(timeshare(int(tid)) for tid in os.listdir("/proc/self/task")
+                         if int(tid) not in tick_ids)
         self.log.info("ready", socket=str(cfg.control.socket), rate_hz=cfg.loop.rate_hz,
                       realtime=self.grant.as_dict() if self.grant else None,
                       tick_thread=(self.tick_source.grant.as_dict()
                                    if self.tick_source.grant else None),
                       imu=d.imu is not None, sim=bool(self.args.sim),
+                      threads_timeshared=timeshared,
                       startup_ms=round((time.monotonic_ns() - self.started_ns) / 1e6, 1))
-        self.notifier.ready(self._status_text())
+        self._maybe_ready()
         tasks = [asyncio.create_task(self._supervise(stop))]
         if self.args.duration is not None:
             loop.call_later(self.args.duration, stop.set)
@@ -350,6 +376,7 @@ class Runtime:
             now_ns = time.monotonic_ns()
             healthy = d.last_tick_ns > 0 and now_ns - d.last_tick_ns < stale_limit_ns
             pinger.poll(now_ns, healthy)
+            self._maybe_ready()
             text = self._status_text()
             if text != last_status:
                 self.notifier.status(text)
@@ -362,12 +389,37 @@ class Runtime:
                 d.peak_tau = 0.0
                 next_line += interval
 
+    def _not_ready(self) -> str | None:
+        """Why READY=1 is withheld: the MCU handshake and a configured IMU must be up."""
+        c, d = self.client, self.daemon
+        if c is None or d is None:
+            return "starting"
+        if not c.handshake_ok:
+            return ("no MCU handshake (" + (c.handshake_error or "not connected")
+                    + "); movexctl clear retries")
+        if self.cfg.imu.enabled and d.imu is None:
+            return f"IMU unavailable ({d.imu_error}); fix it or set imu.enabled: false"
+        return None
+
+    def _maybe_ready(self) -> None:
+        if self._ready_sent:
+            return
+        why = self._not_ready()
+        if why is None:
+            self._ready_sent = True
+            self.notifier.ready(self._status_text())
+        elif not self._not_ready_logged:
+            self._not_ready_logged = True
+            self.log.error("not_ready", reason=why, effect="READY=1 withheld from systemd")
+
     def _status_text(self) -> str:
         d = self.daemon
         if d is None:
             return "starting"
         f = d.safety.fault
-        return (f"mode {d.safety.target_mode.value}, LOA {d.safety.loa * 100:.0f} %, "
+        why = None if self._ready_sent else self._not_ready()
+        return ((f"not ready: {why}; " if why else "")
+                + f"mode {d.safety.target_mode.value}, LOA {d.safety.loa * 100:.0f} %, "
                 + (f"FAULT {f.kind.value}: {f.detail}" if f else "no fault"))
 
     def _status_line(self, rate: float) -> str:
@@ -464,6 +516,10 @@ class Runtime:
                 return {"mode": "off", "message": "disarming: torque fades to zero"}
             if op == "loa":
                 pct = float(args["percent"])
+                if pct > s.limits.loa_max * 100 + 1e-9:  # say it in percent, as it was asked
+                    raise ControlRefused(f"LOA {pct:g} % is above the configured maximum of "
+                                         f"{s.limits.loa_max * 100:g} % "
+                                         "(limits.loa_max_percent)")
                 await d.run_in_tick(lambda: s.request_loa(pct / 100.0))
                 return {"loa_target_percent": pct,
                         "message": f"LOA target {pct:g} % (ramping at "

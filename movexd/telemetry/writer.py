@@ -34,6 +34,7 @@ from typing import Any
 import msgpack
 
 from movexd.logging import get_logger
+from movexd.loop import timeshare
 from movexd.telemetry.record import FIELDS, FORMAT, FORMAT_VERSION
 
 __all__ = ["TelemetryWriter"]
@@ -144,6 +145,7 @@ class TelemetryWriter:
 
     # -- writer thread -----------------------------------------------------------------
     def _run(self) -> None:
+        timeshare()  # disk I/O and encoding must never run at the tick's real-time priority
         while not self._stop.is_set():
             self._wake.wait(self.flush_interval_s)
             self._wake.clear()
