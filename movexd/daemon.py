@@ -153,6 +153,7 @@ class Daemon:
         # tick-owned state
         self.mcu_armed = False
         self.mcu_armed_ns = 0
+        self.mcu_cleared_ns = 0  # rx time of the last MCU CLEAR reply
         self.handshake_seen = client.handshake_ok
         self._last_js = client.joint_states
         self._last_status = client.status
@@ -192,6 +193,11 @@ class Daemon:
         inbox = self.inbox
         while inbox:
             fn, fut = inbox.popleft()
+            if not fut.set_running_or_notify_cancel():
+                # The requester gave up (run_in_tick timed out and told its client "refused"):
+                # applying it late would change what the client was told did not happen, and
+                # set_result on a cancelled future would raise and kill the tick thread.
+                continue
             try:
                 fut.set_result(fn())
             except BaseException as e:  # noqa: BLE001 - handed back to the requester
@@ -230,7 +236,9 @@ class Daemon:
         st = c.status
         if st is not self._last_status and st is not None:
             self._last_status = st
-            if st.state == State.FAULT:
+            # A STATUS received before the CLEAR reply predates the CLEAR (the link keeps
+            # order): it must not latch again the fault just cleared.
+            if st.state == State.FAULT and st.rx_ns > self.mcu_cleared_ns:
                 if s.fault is None:
                     self.trip(FaultKind.MCU_FAULT, f"MCU latched {st.first_fault.name} "
                               f"(active {[f.name for f in st.active_faults]})", now)
@@ -408,6 +416,7 @@ class Daemon:
             if reply.result != Result.OK:
                 raise Refused(f"the MCU refused CLEAR: {Result(reply.result).name} "
                               "(the cause is still present)")
+            self.mcu_cleared_ns = reply.rx_ns
         if not c.handshake_ok:
             await self.handshake()
         if self._js_stale >= self.joint_stale_ticks:

@@ -535,7 +535,13 @@ class Runtime:
             if op == "faults":
                 return d.faults()
             if op == "calibrate":
-                return await d.calibrate()
+                r = await d.calibrate()
+                n = r["samples"]
+                return {**r, "message": (
+                    f"calibrated: encoder zeros L {math.degrees(r['theta_zero_l_rad']):+.2f}° "
+                    f"R {math.degrees(r['theta_zero_r_rad']):+.2f}° from {n['joint']} joint "
+                    "states; " + (f"IMU mounting refined from {n['imu']} samples"
+                                  if r["imu"] else "no IMU") + f"; saved to {r['saved']}")}
             if op == "telemetry":
                 return d.recent_samples(int(args.get("max", 500)), int(args.get("since_ns", 0)))
             if op == "sim_inject":

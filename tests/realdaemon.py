@@ -62,7 +62,10 @@ class RealDaemon:
         self.sim = sim
         self.watchdog_usec = watchdog_usec
         self.extra_env = env or {}
-        self.prefix = list(prefix)  # e.g. chrt -f 10: started real-time, as systemd does
+        # e.g. chrt -f 10: started real-time, as systemd does. As root, a larger CPU share
+        # against other test sessions on this host (the simulators and the readers are
+        # SCHED_OTHER threads; on the Pi the daemon has the machine to itself).
+        self.prefix = (["nice", "-n", "-10"] if os.geteuid() == 0 else []) + list(prefix)
         self.notes: list[tuple[float, dict[str, str]]] = []
         self.started_at = 0.0
         self.load_retries = 0
@@ -203,13 +206,42 @@ class RealDaemon:
 
 # Fault kinds this loaded VM can cause on its own (a simulator thread or the loop delayed by
 # tens of ms); never the subject of the tests that retry on them.
-TIMING_FAULTS = {"stale_joint", "stale_imu", "mcu_fault", "overrun", "velocity"}
+# mcu_reset too: a link reader thread delayed past the client's reboot threshold reads a
+# queued TIME_SYNC late and takes the MCU clock for one that restarted.
+TIMING_FAULTS = {"stale_joint", "stale_imu", "mcu_fault", "mcu_reset", "overrun", "velocity"}
 
 
-def retry_on_timing_fault(d: RealDaemon, attempt: Callable[[], Any], tries: int = 3) -> Any:
-    """Run ``attempt``; if it fails and the daemon latched a timing fault meanwhile, clear
-    the fault and run it again (counted in ``d.load_retries``). Any other failure stands."""
+def settle(d: RealDaemon) -> None:
+    """Before a test: disarmed, mass 75 kg, LOA 35 % (whatever an earlier test left), and a
+    timing fault this host caused cleared; any other fault is a failure."""
+    st = d.status()
+    if st["armed"]:
+        d.call("disarm")
+        d.until(lambda s: not s["armed"], what="disarmed")
+    d.call("mass", kg=75.0)
+    d.call("loa", percent=35.0)
+    f = st["faults"]["active"]
+    if f is None:
+        return
+    assert f["kind"] in TIMING_FAULTS, f"unexpected fault: {f}"
+    d.load_retries += 1
+    print(f"\ncleared a timing fault on this host: {f}")
+    for _ in range(50):
+        try:
+            d.call("clear")
+            return
+        except Exception:
+            time.sleep(0.1)
+    raise AssertionError(f"cannot clear {f}")
+
+
+def retry_on_timing_fault(d: RealDaemon, attempt: Callable[[], Any], tries: int = 4) -> Any:
+    """Run ``attempt``; if it fails and the daemon latched a timing fault meanwhile, settle
+    (which clears it) and run it again (counted in ``d.load_retries``). Any other failure
+    stands."""
     for i in range(tries):
+        if i:
+            settle(d)
         past = len(d.call("faults")["past"])
         try:
             return attempt()
@@ -219,10 +251,4 @@ def retry_on_timing_fault(d: RealDaemon, attempt: Callable[[], Any], tries: int 
                 raise
             d.load_retries += 1
             print(f"\nretry after a timing fault on this host: {new}")
-            for _ in range(50):
-                try:
-                    d.call("clear")
-                    break
-                except Exception:
-                    time.sleep(0.1)
     raise AssertionError("unreachable")

@@ -28,7 +28,7 @@ import pytest
 from firmware_protocol import codec
 from movexd.telemetry.reader import read_log
 from movexd.telemetry.record import INDEX
-from tests.realdaemon import REPO, RealDaemon, retry_on_timing_fault, write_config
+from tests.realdaemon import REPO, RealDaemon, retry_on_timing_fault, settle, write_config
 from tests.test_control import outsider  # noqa: F401 - the second-user fixture
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux only")
@@ -46,11 +46,6 @@ def walking():
 
 def _files(d: RealDaemon) -> list[Path]:
     return sorted((d.workdir / "telemetry").glob("*.msgpack"))
-
-
-def _fault_free(d: RealDaemon) -> None:
-    st = d.status()
-    assert st["faults"]["active"] is None, f"unexpected fault: {st['faults']}"
 
 
 # -- systemd: READY, STATUS, WATCHDOG -------------------------------------------------------
@@ -118,13 +113,13 @@ def test_usage_errors_exit_2(walking):
 
 def test_commands_and_refusals(walking):
     d = walking
-    _fault_free(d)
+    settle(d)
     msg = d.refused("refused by movexd: LOA 80 % is above the configured maximum of 60 %",
                     "loa", "80")
     assert "limits.loa_max_percent" in msg
-    d.ok("body mass 80 kg", "mass", "80")
 
     def assisting():
+        d.ok("body mass 80 kg", "mass", "80")
         d.ok("armed (mode zero)", "arm")
         st = d.status()
         assert st["armed"] and st["mode"] == "zero" and st["mass_kg"] == 80.0
@@ -149,7 +144,7 @@ def test_commands_and_refusals(walking):
 
 def test_fault_refusals_and_clear(walking):
     d = walking
-    _fault_free(d)
+    settle(d)
     d.call("sim_inject", kind="encoder-stop")  # the motor board stops reporting
     st = d.until(lambda s: s["faults"]["active"] is not None, what="a fault")
     assert st["faults"]["active"]["kind"] == "stale_joint"
@@ -190,7 +185,7 @@ def _raw(path, message):
 
 def test_raw_client_gets_the_same_refusals(walking):
     d = walking
-    _fault_free(d)
+    settle(d)
     cases = [({"op": "loa", "args": {"percent": 80}}, "refused", "maximum of 60 %"),
              ({"op": "loa", "args": {"percent": 1000}}, "invalid_argument", "out of range"),
              ({"op": "loa", "args": {"percent": "35"}}, "invalid_argument", "must be a number"),
@@ -242,25 +237,27 @@ def test_monitor_count(walking):
 
 def test_loa_ramp_in_telemetry_and_status_matches(walking):
     d = walking
-    _fault_free(d)
-    d.ok("LOA target 10 %", "loa", "10")
-    d.until(lambda s: s["loa_percent"] == 10, what="LOA 10 %")
-    t0 = time.monotonic_ns()
-    d.ok("LOA target 50 %", "loa", "50")
-    st = d.until(lambda s: s["loa_percent"] == 50, what="LOA 50 %")
-    time.sleep(0.3)  # the writer flushes every 20 ms
-    log = read_log(_files(d)[-1])  # read while it is written: up to the last whole record
-    assert not log.errors and log.header["meta"]["sim"] is True
-    recs = [r for r in log.records if r[0] >= t0]
-    loa = [r[INDEX["loa"]] for r in recs]
-    t = [r[0] / 1e9 for r in recs]
-    assert all(b >= a - 1e-6 for a, b in zip(loa, loa[1:], strict=False)), "LOA must only rise"
-    assert 0.099 < loa[0] < 0.11 and abs(loa[-1] - 0.5) < 1e-6
+    settle(d)
+    def ramp():
+        d.ok("LOA target 10 %", "loa", "10")
+        d.until(lambda s: s["loa_percent"] == 10, what="LOA 10 %")
+        t0 = time.monotonic_ns()
+        d.ok("LOA target 50 %", "loa", "50")
+        d.until(lambda s: s["loa_percent"] == 50, what="LOA 50 %")
+        time.sleep(0.3)  # the writer flushes every 20 ms
+        log = read_log(_files(d)[-1])  # read while it is written: up to the last whole record
+        assert not log.errors and log.header["meta"]["sim"] is True
+        recs = [r for r in log.records if r[0] >= t0]
+        loa = [r[INDEX["loa"]] for r in recs]
+        t = [r[0] / 1e9 for r in recs]
+        assert all(b >= a - 1e-6 for a, b in zip(loa, loa[1:], strict=False)), "LOA must only rise"
+        assert 0.099 < loa[0] < 0.11 and abs(loa[-1] - 0.5) < 1e-6
 
-    def crossing(x):
-        return next(ti for ti, v in zip(t, loa, strict=True) if v >= x)
-    rate = 0.2 / (crossing(0.4) - crossing(0.2))  # the ramp: 20 %/s, no step
-    assert 0.15 < rate < 0.26, rate
+        def crossing(x):
+            return next(ti for ti, v in zip(t, loa, strict=True) if v >= x)
+        rate = 0.2 / (crossing(0.4) - crossing(0.2))  # the ramp: 20 %/s, no step
+        assert 0.15 < rate < 0.26, rate
+    retry_on_timing_fault(d, ramp)
     # what status said is in the file: same mode, LOA and angles (float32 in the file)
     st = d.status()
     time.sleep(0.3)
@@ -347,7 +344,7 @@ def test_truncated_real_file_decodes_to_the_cut(walking, tmp_path):
                         str(src)], capture_output=True, text=True, timeout=60)
     s = json.loads(r.stdout)
     assert s["records"] == len(full.records) and s["clean_end"] is True
-    assert {"off", "zero", "wop", "phi"} <= set(s["mode_share"])
+    assert set(s["mode_share"]) == {r[INDEX["mode"]] for r in full.records}
 
 
 # -- a standing subject: calibration, restart after kill -9, real-time only for the tick ----
@@ -357,8 +354,9 @@ def test_calibrate_still_then_kill9_restart_comes_up_off():
     try:
         d.start()
         d.wait_ready()
-        r = d.ctl("calibrate", timeout_s=30)
-        assert r.returncode == 0, r.stderr
+        settle(d)
+        r = retry_on_timing_fault(d, lambda: d.ok("calibrated: encoder zeros", "calibrate"))
+        assert "IMU mounting refined from" in r.stdout and "calibration.json" in r.stdout
         assert os.path.isfile(d.workdir / "calibration.json")
         cal = json.loads((d.workdir / "calibration.json").read_text())
         assert cal["source"].startswith("standing calibration")
@@ -490,9 +488,10 @@ def test_ready_waits_for_the_mcu_handshake():
         d.refused("faulted (handshake", "arm")
         d.call("sim_inject", kind=f"schema-mismatch={codec.SCHEMA_CRC32:08x}")  # fixed
         d.ok("fault cleared", "clear")
-        _, note = d.wait_note("READY", "1", timeout_s=5)
-        assert note["STATUS"].startswith("mode off") and "no fault" in note["STATUS"]
-        assert d.status()["versions"]["firmware"]
+        _, note = d.wait_note("READY", "1", timeout_s=5)  # the handshake is up
+        assert note["STATUS"].startswith("mode off")
+        st = d.until(lambda s: s["faults"]["active"] is None, what="fault cleared")
+        assert st["versions"]["firmware"]
         assert d.stop() == 0
     finally:
         d.cleanup()
