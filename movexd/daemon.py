@@ -206,6 +206,11 @@ class Daemon:
         # next tick, as post() promises, instead of looping inside this one
         for _ in range(len(inbox)):
             fn, fut = inbox.popleft()
+            if not fut.set_running_or_notify_cancel():
+                # The requester gave up (run_in_tick timed out and told its client "refused"):
+                # applying it late would change what the client was told did not happen, and
+                # set_result on a cancelled future would raise and kill the tick thread.
+                continue
             try:
                 fut.set_result(fn())
             except BaseException as e:  # noqa: BLE001 - handed back to the requester

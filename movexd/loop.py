@@ -210,6 +210,20 @@ def apply_realtime(*, fifo_priority: int | None, cpu: int | None, mlockall: bool
     return g
 
 
+def helper_fifo(tid: int, priority: int) -> bool:
+    """Put thread ``tid`` on SCHED_FIFO at ``priority`` (below the tick's); True if granted.
+
+    The daemon's helper threads (link and IMU readers, telemetry writer, asyncio) run real-time
+    just below the tick: the tick needs the GIL, and a helper preempted by an ordinary process
+    while holding it would stall the tick (priority inversion through the GIL).
+    """
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 # --- tick sources --------------------------------------------------------------------------
 
 TickCallback = Callable[[Tick], None]

@@ -14,6 +14,7 @@ import os
 import resource
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,7 +32,7 @@ from .daemon import BenchRecorder, Daemon, load_calibration
 from .imu import ImuError, MountingCalibration
 from .logging import configure as configure_logging
 from .logging import get_logger
-from .loop import ThreadTickSource, apply_realtime
+from .loop import ThreadTickSource, apply_realtime, helper_fifo
 from .safety import FaultKind
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
@@ -150,6 +151,8 @@ class Runtime:
         self.started_ns = time.monotonic_ns()
         self.exit_code = 0
         self.grant: Any = None
+        self._ready_sent = False
+        self._not_ready_logged = False
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -170,8 +173,9 @@ class Runtime:
         if args.sim:
             transport = self._start_sim(gait_t0)
         else:
-            if args.sim_inject or args.sim_mode != "off":
-                raise StartupError("--sim-inject and --sim-mode need --sim", exit_code=2)
+            if args.sim_inject or args.sim_mode != "off" or args.sim_still:
+                raise StartupError("--sim-inject, --sim-mode and --sim-still need --sim",
+                                   exit_code=2)
             transport = self._open_link()
         self.client = client = Stm32Client(transport).start()
         handshake_error = None
@@ -241,7 +245,7 @@ class Runtime:
             cpu=cfg.loop.cpu, spin_ns=cfg.loop.spin_us * 1000)
 
     def _start_sim(self, gait_t0: int) -> Any:
-        from firmware_protocol.sim.gait import FourierGait
+        from firmware_protocol.sim.gait import FourierGait, StillStance
         from firmware_protocol.sim.stm32 import Stm32Model
         from firmware_protocol.sim.stm32_runner import Stm32SimRunner, parse_injection
         from firmware_protocol.transport.can import CanTransport
@@ -253,7 +257,7 @@ class Runtime:
         stm32_inj, imu_inj = [], []
         for text in args.sim_inject:
             kind = text.partition("@")[0]
-            if kind.partition("=")[0] in IMU_INJECTIONS:
+            if kind.partition("=")[0] in (*IMU_INJECTIONS, "stall"):
                 at = text.partition("@")[2]
                 try:
                     imu_inj.append((float(at or 0.0), kind))
@@ -265,7 +269,7 @@ class Runtime:
                     stm32_inj.append(parse_injection(text))
                 except ValueError as e:
                     raise StartupError(f"--sim-inject: {e}", exit_code=2) from None
-        gait = FourierGait()
+        gait = StillStance() if args.sim_still else FourierGait()
         channel = cfg.link.can.channel
         model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=gait, trajectory_t0_ns=gait_t0)
         runner = Stm32SimRunner(CanTransport(interface="virtual", channel=channel), model,
@@ -346,13 +350,25 @@ class Runtime:
         if self.server.group_warning:
             self.log.warning("control_group", note=self.server.group_warning)
         d.scheduler = self.tick_source.start()
+        # Every other thread (asyncio, link and IMU readers, telemetry, simulators, and
+        # threads started since, such as numpy's BLAS) runs FIFO just below the tick: see
+        # movexd.loop.helper_fifo for why. Without the privilege they stay as they are.
+        tick_ids = {t.native_id for t in threading.enumerate() if t.name == "movexd-tick"}
+        prio = cfg.loop.sched_fifo_priority
+        helpers_rt = 0
+        if prio is not None and self.tick_source.grant is not None and \
+                self.tick_source.grant.sched_fifo_priority is not None:
+            helpers_rt = sum(helper_fifo(int(tid), max(1, prio - 10))
+                             for tid in os.listdir("/proc/self/task")
+                             if int(tid) not in tick_ids)
         self.log.info("ready", socket=str(cfg.control.socket), rate_hz=cfg.loop.rate_hz,
                       realtime=self.grant.as_dict() if self.grant else None,
                       tick_thread=(self.tick_source.grant.as_dict()
                                    if self.tick_source.grant else None),
                       imu=d.imu is not None, sim=bool(self.args.sim),
+                      helper_threads_fifo=helpers_rt,
                       startup_ms=round((time.monotonic_ns() - self.started_ns) / 1e6, 1))
-        self.notifier.ready(self._status_text())
+        self._maybe_ready()
         tasks = [asyncio.create_task(self._supervise(stop))]
         if self.args.duration is not None:
             loop.call_later(self.args.duration, stop.set)
@@ -393,6 +409,7 @@ class Runtime:
             now_ns = time.monotonic_ns()
             healthy = d.last_tick_ns > 0 and now_ns - d.last_tick_ns < stale_limit_ns
             pinger.poll(now_ns, healthy)
+            self._maybe_ready()
             text = self._status_text()
             if text != last_status:
                 self.notifier.status(text)
@@ -405,12 +422,37 @@ class Runtime:
                 d.peak_tau = 0.0
                 next_line += interval
 
+    def _not_ready(self) -> str | None:
+        """Why READY=1 is withheld: the MCU handshake and a configured IMU must be up."""
+        c, d = self.client, self.daemon
+        if c is None or d is None:
+            return "starting"
+        if not c.handshake_ok:
+            return ("no MCU handshake (" + (c.handshake_error or "not connected")
+                    + "); movexctl clear retries")
+        if self.cfg.imu.enabled and d.imu is None:
+            return f"IMU unavailable ({d.imu_error}); fix it or set imu.enabled: false"
+        return None
+
+    def _maybe_ready(self) -> None:
+        if self._ready_sent:
+            return
+        why = self._not_ready()
+        if why is None:
+            self._ready_sent = True
+            self.notifier.ready(self._status_text())
+        elif not self._not_ready_logged:
+            self._not_ready_logged = True
+            self.log.error("not_ready", reason=why, effect="READY=1 withheld from systemd")
+
     def _status_text(self) -> str:
         d = self.daemon
         if d is None:
             return "starting"
         f = d.safety.fault
-        return (f"mode {d.safety.target_mode.value}, LOA {d.safety.loa * 100:.0f} %, "
+        why = None if self._ready_sent else self._not_ready()
+        return ((f"not ready: {why}; " if why else "")
+                + f"mode {d.safety.target_mode.value}, LOA {d.safety.loa * 100:.0f} %, "
                 + (f"FAULT {f.kind.value}: {f.detail}" if f else "no fault"))
 
     def _status_line(self, rate: float) -> str:
@@ -507,6 +549,10 @@ class Runtime:
                 return {"mode": "off", "message": "disarming: torque fades to zero"}
             if op == "loa":
                 pct = float(args["percent"])
+                if pct > s.limits.loa_max * 100 + 1e-9:  # say it in percent, as it was asked
+                    raise ControlRefused(f"LOA {pct:g} % is above the configured maximum of "
+                                         f"{s.limits.loa_max * 100:g} % "
+                                         "(limits.loa_max_percent)")
                 await d.run_in_tick(lambda: s.request_loa(pct / 100.0))
                 return {"loa_target_percent": pct,
                         "message": f"LOA target {pct:g} % (ramping at "
@@ -522,7 +568,13 @@ class Runtime:
             if op == "faults":
                 return d.faults()
             if op == "calibrate":
-                return await d.calibrate()
+                r = await d.calibrate()
+                n = r["samples"]
+                return {**r, "message": (
+                    f"calibrated: encoder zeros L {math.degrees(r['theta_zero_l_rad']):+.2f}° "
+                    f"R {math.degrees(r['theta_zero_r_rad']):+.2f}° from {n['joint']} joint "
+                    "states; " + (f"IMU mounting refined from {n['imu']} samples"
+                                  if r["imu"] else "no IMU") + f"; saved to {r['saved']}")}
             if op == "telemetry":
                 return d.recent_samples(int(args.get("max", 500)), int(args.get("since_ns", 0)))
             if op == "sim_inject":
