@@ -94,8 +94,8 @@ class SimHardware:
             ms, n = float(ms_text), int(n_text or 1)
         except ValueError:
             ms = n = -1
-        if not (0 < ms <= 1000 and 1 <= n <= 1000):
-            raise ControlRefused(f"stall={arg!r}: expected stall=MS[:N] with 0 < MS <= 1000 "
+        if not (0 < ms <= 10_000 and 1 <= n <= 1000):
+            raise ControlRefused(f"stall={arg!r}: expected stall=MS[:N] with 0 < MS <= 10000 "
                                  "and 1 <= N <= 1000")
         post = self.post
         if post is None:
