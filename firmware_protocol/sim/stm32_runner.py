@@ -218,8 +218,16 @@ class Stm32SimRunner:
                 wait = MAX_WAIT_S if wait > MAX_WAIT_S else 0.0 if wait < 0 else wait
                 rx = t.receive(wait)
                 with self.lock:
+                    out = []
+                    # A board handles each frame as it arrives (an interrupt). If this thread
+                    # ran late, frames already waiting were received at their own times, not
+                    # now: otherwise a starved simulator would time out on commands it had.
+                    while rx is not None:
+                        at = min(max(rx.rx_ns, self._last_ns), self.clock_ns())
+                        self._last_ns = at
+                        out += m.receive(at, rx.can_id, rx.data)
+                        rx = t.receive(0.0)
                     now = self._now()
-                    out = m.receive(now, rx.can_id, rx.data) if rx is not None else []
                     out += m.tick(now)
                     while self._injections and (
                             now >= self._t_start_ns + int(self._injections[0].at_s * 1e9)):
