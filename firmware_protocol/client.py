@@ -31,7 +31,8 @@ from .transport.base import Received, Transport, TransportClosed
 
 RETRY_INTERVAL_S = 0.025
 MAX_ATTEMPTS = 8
-REBOOT_DEFICIT_US = 250_000  # MCU clock behind ours by more than this: it restarted
+REBOOT_DEFICIT_US = 250_000  # MCU clock back by more than this: it restarted
+WRAP_WINDOW_US = 10_000_000  # a step from the last 10 s of the u32 to its first 10 s: a wrap
 
 
 class ClientError(RuntimeError):
@@ -317,12 +318,13 @@ class Stm32Client:
         elif name == "TIME_SYNC":
             us = int(s["mcu_time_us"])
             if self.mcu_time is not None:
-                # The MCU clock must advance with ours; one that fell behind the prediction by
-                # more than any transport delay (or went backwards, not a u32 wrap) restarted.
-                last_us, last_rx = self.mcu_time
-                expected = (last_us + (rx_ns - last_rx) // 1000) & 0xFFFFFFFF
-                behind = (expected - us) & 0xFFFFFFFF
-                if REBOOT_DEFICIT_US < behind < 1 << 31:
+                # A restarted MCU's clock went back (to its few ms since boot); a u32 wrap is
+                # not a restart. Our receive times cannot judge it: frames buffered while this
+                # process was stopped or starved arrive late and together, so an MCU clock
+                # "behind our prediction" is what any host stall looks like.
+                last_us = self.mcu_time[0]
+                wrapped = last_us > 0xFFFFFFFF - WRAP_WINDOW_US and us < WRAP_WINDOW_US
+                if us + REBOOT_DEFICIT_US < last_us and not wrapped:
                     self._on_reboot()
             self.mcu_time = (us, rx_ns)
         elif name == "VERSION_INFO":
