@@ -35,6 +35,8 @@ from .safety import FaultKind
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
 
+TELEMETRY_MIN_INTERVAL_S = 0.025  # `telemetry` requests: 40 a second in all (monitor: 10)
+
 IMU_INJECTIONS = ("imu-stop", "imu-resume", "imu-nan", "imu-invalid", "imu-corrupt",
                   "imu-mute", "imu-unmute")
 
@@ -118,6 +120,8 @@ class Runtime:
         self.started_ns = time.monotonic_ns()
         self.exit_code = 0
         self.grant: Any = None
+        self._telemetry_lock = asyncio.Lock()
+        self._telemetry_next = 0.0
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -484,7 +488,16 @@ class Runtime:
             if op == "calibrate":
                 return await d.calibrate()
             if op == "telemetry":
-                return d.recent_samples(int(args.get("max", 500)), int(args.get("since_ns", 0)))
+                # The heaviest request (rows built and encoded under the GIL the tick needs):
+                # one at a time and at most 1/TELEMETRY_MIN_INTERVAL_S a second in all, so a
+                # flood of them cannot starve the loop (found by the HIL socket-abuse case).
+                async with self._telemetry_lock:
+                    wait = self._telemetry_next - time.monotonic()
+                    if wait > 0:
+                        await asyncio.sleep(wait)
+                    self._telemetry_next = time.monotonic() + TELEMETRY_MIN_INTERVAL_S
+                    return d.recent_samples(int(args.get("max", 500)),
+                                            int(args.get("since_ns", 0)))
             if op == "sim_inject":
                 if self.sim is None:
                     raise ControlRefused("sim_inject works only when movexd runs with --sim")
