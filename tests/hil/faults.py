@@ -326,31 +326,43 @@ def daemon_sigstop(link: str, tmp: Path) -> CaseResult:
 
 
 def overruns(link: str, tmp: Path) -> CaseResult:
-    """CPU starvation: the daemon stopped 5 ms and continued 0.3 ms, over and over."""
+    """CPU starvation: the daemon stopped 5 ms and continued 0.6 ms, over and over."""
     with _rig(link, tmp) as rig:
         rig.assist("phi", LOA)
         assert rig.daemon is not None
         pid = rig.daemon.pid
         t = time.monotonic_ns()
+        bursts = 0
+        # the starver outranks the daemon (a stuck higher-priority task), when permitted
+        with contextlib.suppress(PermissionError, OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(95))
         try:
-            for _ in range(40):
+            while bursts < 200 and not (bursts % 20 == 0 and bursts
+                                        and rig.status()["faults"]["active"]):
                 os.kill(pid, signal.SIGSTOP)
                 time.sleep(0.005)
                 os.kill(pid, signal.SIGCONT)
-                time.sleep(0.0003)
+                time.sleep(0.0006)  # one tick's worth: it runs late, and once
+                bursts += 1
         finally:
             os.kill(pid, signal.SIGCONT)
+            with contextlib.suppress(PermissionError, OSError):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         active = rig.wait_fault(2.0)
         check(active and active["kind"] == "overrun", f"latched {active}, expected overrun")
-        r = reaction(rig.telemetry(t - 100_000_000), t)
+        rows = rig.telemetry(t - 100_000_000)
+        r = reaction(rows, t)
         check(r and r["zero_at_latch"] and r["zero_after"], "torque not zero from the fault on")
         assert r is not None
         n = rig.cfg["loop"]["overrun_fault_count"]
-        budget = n + RESPONSE_TICKS + 2
-        check(r["ticks"] <= budget, f"zero after {r['ticks']} ticks, budget {budget}")
+        # the tick that counts the n-th consecutive overrun is the faulted one, with zero
+        i = next(k for k, x in enumerate(rows) if x[T_NS] == r["t_fault_ns"])
+        check(i > 0 and rows[i][OVERRUNS] > rows[i - 1][OVERRUNS],
+              "the faulted tick is not the overrun that reached the count")
         _latched_then_clear(rig, None, "phi", "overrun")
         return CaseResult("", link, True, "overrun", r["ticks"], r["ms"],
-                          note=f"{n} consecutive overruns; budget {budget} ticks")
+                          note=f"{n} consecutive overruns after {bursts} stop/continue bursts; "
+                               "zero on the tick that counted the last one")
 
 
 def disk_full(link: str, tmp: Path) -> CaseResult:
@@ -546,52 +558,56 @@ def socket_abuse(link: str, tmp: Path) -> CaseResult:
               f"abuse changed the state: mode {st['mode']}, LOA {st['loa_target_percent']}")
         check(refused >= 11, f"only {refused} of 12 bad requests refused")
 
-        # the flood: 4 clients as fast as the server lets them, for 3 s, against a quiet 3 s
+        # floods: 4 clients as fast as the server lets them, 3 s each, against a quiet 3 s:
+        # cheap requests (status), then the heaviest (telemetry, 500 records each)
         time.sleep(0.5)
         q0 = time.monotonic_ns()
         time.sleep(3.0)
         q1 = time.monotonic_ns()
-        stop = threading.Event()
-        counts = [0] * 4
-
-        def flood(i: int) -> None:
-            with contextlib.suppress(OSError, ControlError):
-                with ControlClient(path, timeout_s=3.0) as fc:
-                    while not stop.is_set():
-                        fc.call("status" if i % 2 else "telemetry", **({} if i % 2 else
-                                                                       {"max": 500}))
-                        counts[i] += 1
-            while not stop.is_set():  # refused or dropped: keep pushing garbage
-                raw(b"\xff" * 512)
-                counts[i] += 1
-
-        threads = [threading.Thread(target=flood, args=(i,), daemon=True) for i in range(4)]
-        f0 = time.monotonic_ns()
-        for th in threads:
-            th.start()
-        time.sleep(3.0)
-        stop.set()
-        f1 = time.monotonic_ns()
-        for th in threads:
-            th.join(5)
-        check(rig.daemon is not None and rig.daemon.poll() is None, "the daemon died")
         rows_q = [r for r in rig.telemetry(q0) if r[T_NS] < q1]
-        rows_f = [r for r in rig.telemetry(f0) if r[T_NS] < f1]
-        check(len(rows_q) > 100 and len(rows_f) > 100, "too few records to compare")
-        qs, fs = _tick_stats(rows_q, rig), _tick_stats(rows_f, rig)
-        st = rig.status()
-        check(st["faults"]["active"] is None, f"the flood caused a fault: "
-                                              f"{st['faults']['active']}")
-        check(peak_torque(rows_f) > 0.5, "assistance stopped during the flood")
-        # stated bound: the flood may cost at most 5 % of ticks (late >1.5 T) beyond the quiet run
-        bound = 0.05
-        check(fs["late_frac"] <= qs["late_frac"] + bound,
-              f"late ticks {fs['late_frac']:.1%} in the flood vs {qs['late_frac']:.1%} quiet "
-              f"(bound +{bound:.0%})")
-        return CaseResult("", link, True, "none", side="n/a",
-                          note=f"{refused} bad requests refused; flood {sum(counts)} req: late "
-                               f"{fs['late_frac']:.1%} vs quiet {qs['late_frac']:.1%}, "
-                               f"overruns +{fs['overruns']} vs +{qs['overruns']}")
+        qs = _tick_stats(rows_q, rig)
+        bound = 0.05  # stated bound: at most 5 % more ticks late (> 1.5 T) than the quiet run
+        figures, over = [], []
+        for op, args in (("status", {}), ("telemetry", {"max": 500})):
+            stop = threading.Event()
+            counts = [0] * 4
+
+            def flood(i: int, op: str = op, args: dict[str, Any] = args,
+                      stop: threading.Event = stop, counts: list[int] = counts) -> None:
+                with contextlib.suppress(OSError, ControlError):
+                    with ControlClient(path, timeout_s=3.0) as fc:
+                        while not stop.is_set():
+                            fc.call(op, **args)
+                            counts[i] += 1
+                while not stop.is_set():  # refused or dropped: keep pushing garbage
+                    raw(b"\xff" * 512)
+                    counts[i] += 1
+
+            threads = [threading.Thread(target=flood, args=(i,), daemon=True) for i in range(4)]
+            f0 = time.monotonic_ns()
+            for th in threads:
+                th.start()
+            time.sleep(3.0)
+            stop.set()
+            f1 = time.monotonic_ns()
+            for th in threads:
+                th.join(5)
+            check(rig.daemon is not None and rig.daemon.poll() is None, "the daemon died")
+            rows_f = [r for r in rig.telemetry(f0) if r[T_NS] < f1]
+            check(len(rows_q) > 100 and len(rows_f) > 100, "too few records to compare")
+            fs = _tick_stats(rows_f, rig)
+            st = rig.status()
+            check(st["faults"]["active"] is None, f"the {op} flood caused a fault: "
+                                                  f"{st['faults']['active']}")
+            check(peak_torque(rows_f) > 0.5, f"assistance stopped during the {op} flood")
+            figures.append(f"{op} flood {sum(counts) / 3:.0f} req/s: late {fs['late_frac']:.1%}"
+                           f", overruns +{fs['overruns']}")
+            if fs["late_frac"] > qs["late_frac"] + bound:
+                over.append(figures[-1])
+        summary = (f"{refused} bad requests refused; quiet: late {qs['late_frac']:.1%}, "
+                   f"overruns +{qs['overruns']}; " + "; ".join(figures))
+        check(not over, f"beyond the bound (+{bound:.0%} late ticks): {summary}")
+        return CaseResult("", link, True, "none", side="n/a", note=summary)
 
 
 def _tick_stats(rows: list[list[Any]], rig: Rig) -> dict[str, Any]:

@@ -1,8 +1,9 @@
 """`make faults`: the fault-injection matrix over every available link, as deployed.
 
 Each case starts its own daemon and simulators (separate processes, own temporary directory,
-own control socket and ptys), so cases are independent; at most --jobs run at a time (default
-2: the daemon's tick and the simulators need a core each pair to keep time).
+own control socket and ptys), so cases are independent; --jobs run at a time (default 1,
+FAULTS_JOBS: on this 2-vCPU VM two cases at a time stall each other's daemon and simulators
+past the thresholds, which shows up as faults before any injection).
 
     python tools/faults/run.py [--jobs N] [--kinds a,b] [--links uart,slcan] [--json PATH]
 
@@ -41,7 +42,9 @@ def table(rows: list[list[str]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--jobs", type=int, default=int(os.environ.get("FAULTS_JOBS", 1)),
+                   help="cases at a time (default 1, FAULTS_JOBS: two at a time on this 2-vCPU "
+                        "VM stall each other past the thresholds)")
     p.add_argument("--kinds", default=None, help="comma-separated subset of: " + ", ".join(KINDS))
     p.add_argument("--links", default=None, help="comma-separated subset of: " + ", ".join(LINKS))
     p.add_argument("--json", type=Path, default=None, help="write the results here")
