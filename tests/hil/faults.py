@@ -623,10 +623,13 @@ def _tick_stats(rows: list[list[Any]], rig: Rig) -> dict[str, Any]:
 SEPARATE_PROCESS = {"uart", "slcan", "vcan0"}  # the firmware outlives the daemon
 
 KINDS: dict[str, tuple[Callable[[str, Path], CaseResult], set[str] | None, str]] = {
+    # stale windows count from the injection in the simulator's process: replies already in
+    # flight (up to two commands) still arrive after it, hence 3 ticks of slack
     "encoder-stop": (daemon_side(_mcu("encoder-stop"), "stale_joint", _joint_window,
-                                 undo=_undo_mcu("encoder-resume")), None,
+                                 undo=_undo_mcu("encoder-resume"), slack_ticks=3), None,
                      "JOINT_STATE frames stop"),
-    "imu-stop": (daemon_side(_imu("stop"), "stale_imu", _imu_window, undo=_undo_imu("resume")),
+    "imu-stop": (daemon_side(_imu("stop"), "stale_imu", _imu_window, undo=_undo_imu("resume"),
+                             slack_ticks=3),
                  None, "IMU stream stops in PHI"),
     "imu-stop-wop": (imu_stop_in_wop, None, "IMU stream stops in WOP: assistance continues"),
     "imu-nan": (daemon_side(_imu("nan", 100), "nan"), None, "NaN in the IMU attitude"),
