@@ -163,6 +163,7 @@ class Daemon:
         self.mcu_armed_ns = 0
         self.handshake_seen = client.handshake_ok
         self._reset_wait = 0
+        self._status_after_ns = 0  # STATUS frames received up to here predate an MCU CLEAR
         self._last_js = client.joint_states
         self._last_status = client.status
         self._js_stale = 0
@@ -253,7 +254,9 @@ class Daemon:
         st = c.status
         if st is not self._last_status and st is not None:
             self._last_status = st
-            if st.state == State.FAULT:
+            if st.state == State.FAULT and st.rx_ns <= self._status_after_ns:
+                pass  # sent before the MCU answered our CLEAR: not a new fault
+            elif st.state == State.FAULT:
                 if s.fault is None:
                     self.trip(FaultKind.MCU_FAULT, f"MCU latched {st.first_fault.name} "
                               f"(active {[f.name for f in st.active_faults]})", now)
@@ -426,6 +429,7 @@ class Daemon:
         s = self.safety
         c = self.client
         st = c.status
+        mcu_cleared_ns = 0
         if st is not None and st.state == State.FAULT:
             try:
                 reply = await asyncio.wait_for(asyncio.wrap_future(c.submit(Op.CLEAR)), 1.0)
@@ -434,6 +438,9 @@ class Daemon:
             if reply.result != Result.OK:
                 raise Refused(f"the MCU refused CLEAR: {Result(reply.result).name} "
                               "(the cause is still present)")
+            # a STATUS (FAULT) the MCU sent before handling CLEAR arrived before this reply
+            # (one link, in order); the tick must not take it for a new fault after the clear
+            mcu_cleared_ns = reply.rx_ns
         if not c.handshake_ok:
             await self.handshake()
         if self._js_stale >= self.joint_stale_ticks:
@@ -441,7 +448,11 @@ class Daemon:
                           "check the link to the motor board")
         if self.scheduler is not None:
             self.scheduler.reset_fault()
-        cleared = await self.run_in_tick(s.clear)
+        def do_clear() -> Any:
+            self._status_after_ns = max(self._status_after_ns, mcu_cleared_ns)
+            return s.clear()
+
+        cleared = await self.run_in_tick(do_clear)
         return {"cleared": None if cleared is None else
                 {"kind": cleared.kind.value, "detail": cleared.detail}}
 

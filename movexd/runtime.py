@@ -35,7 +35,7 @@ from .safety import FaultKind
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
 
-TELEMETRY_MIN_INTERVAL_S = 0.025  # `telemetry` requests: 40 a second in all (monitor: 10)
+TELEMETRY_MIN_INTERVAL_S = 0.05  # `telemetry` requests: 20 a second in all (monitor: 4)
 
 IMU_INJECTIONS = ("imu-stop", "imu-resume", "imu-nan", "imu-invalid", "imu-corrupt",
                   "imu-mute", "imu-unmute")
