@@ -75,9 +75,10 @@ def unit_watchdog_s() -> float:
     return float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
 
 
-# As deployed: systemd starts movexd under SCHED_FIFO 80 (CPUSchedulingPolicy=fifo, every
-# thread inherits it). The simulators stand in for hardware, which a busy host never delays:
-# they run above the daemon. Only where permitted (root, RLIMIT_RTPRIO); MOVEX_HIL_RT=0: off.
+# As deployed: systemd starts movexd under SCHED_FIFO 80 with CPUSchedulingResetOnFork=true
+# (the main thread is FIFO, threads it starts are not; the tick thread raises itself). The
+# simulators stand in for hardware, which a busy host never delays: they run above the
+# daemon. Only where permitted (root, RLIMIT_RTPRIO); MOVEX_HIL_RT=0: off.
 DAEMON_FIFO = 80
 SIM_FIFO = 90
 
@@ -85,7 +86,7 @@ SIM_FIFO = 90
 _PR_SET_PDEATHSIG = 1
 
 
-def _fifo(priority: int) -> Any:
+def _fifo(priority: int, reset_on_fork: bool = False) -> Any:
     """preexec_fn: SCHED_FIFO when permitted; SIGTERM when the harness thread that started it
     dies (no orphaned daemons or simulators after an interrupted run)."""
     rt = os.environ.get("MOVEX_HIL_RT", "1") != "0"
@@ -96,7 +97,8 @@ def _fifo(priority: int) -> Any:
         ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
         if rt:
             try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
+                os.sched_setscheduler(0, policy, os.sched_param(priority))
             except (PermissionError, OSError):
                 pass  # runs SCHED_OTHER; timing on a busy host is then the host's
 
@@ -282,7 +284,8 @@ class Rig:
                *([] if self.telemetry_on else ["--no-telemetry"]), *self.extra_args]
         with self.log_path.open("a") as log:
             self.daemon = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                           text=True, preexec_fn=_fifo(DAEMON_FIFO))
+                                           text=True,
+                                           preexec_fn=_fifo(DAEMON_FIFO, reset_on_fork=True))
         if expect_ready and not self.systemd.wait_for("READY", timeout_s):
             self.stop()
             raise RuntimeError(f"movexd on {self.link} sent no READY=1 within {timeout_s} s: "

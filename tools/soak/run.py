@@ -25,6 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+from movexd.control.client import ControlError  # noqa: E402
 from movexd.telemetry.reader import read_logs  # noqa: E402
 from tests.hil.faults import _summary_ticks  # noqa: E402
 from tests.hil.harness import T_NS, Rig, available_links  # noqa: E402
@@ -43,6 +44,14 @@ def rss_kb(pid: int) -> int:
 
 def fds(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def _try(rig: Rig, op: str, **args: object) -> None:
+    """A request the soak makes; a refusal (e.g. clear while a cause persists) is printed."""
+    try:
+        rig.call(op, **args)
+    except ControlError as e:
+        print(f"    {op} refused: {e}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,28 +100,29 @@ def soak(rig: Rig, pid: int, a: argparse.Namespace) -> bool:
             spurious.append(f"{active['kind']}: {active['detail']}")
             print(f"  [{now - t_start:6.0f} s] unexpected fault {spurious[-1]}", flush=True)
             time.sleep(0.2)
-            rig.call("clear")
-            rig.call("mode", mode=mode)
+            _try(rig, "clear")
+            _try(rig, "mode", mode=mode)
             continue
         if now >= next_fault:
             kind, undo = FAULTS[n_injected % len(FAULTS)]
             n_injected += 1
+            if mode != "phi":  # inject while assisting in PHI
+                mode = "phi"
+                _try(rig, "mode", mode="phi")
+                time.sleep(1.2)
             if kind == "imu":
                 rig.inject_imu("stop")
             else:
                 rig.inject_mcu(kind)
-            if mode != "phi" and kind == "imu":
-                rig.call("mode", mode="phi")
             f = rig.wait_fault(3.0)
             if undo == "resume":
                 rig.inject_imu("resume")
             elif undo is not None:
                 rig.inject_mcu(undo)
-            time.sleep(0.2)
-            rig.call("clear")
-            mode = "phi"
-            rig.call("loa", percent=35.0)
-            rig.call("mode", mode="phi")
+            time.sleep(0.3)
+            _try(rig, "clear")
+            _try(rig, "loa", percent=35.0)
+            _try(rig, "mode", mode="phi")
             print(f"  [{now - t_start:6.0f} s] injected {kind}: "
                   f"{f['kind'] if f else 'NO FAULT'}; cleared, PHI again", flush=True)
             if f is None:
@@ -124,9 +134,9 @@ def soak(rig: Rig, pid: int, a: argparse.Namespace) -> bool:
             n_change += 1
             if n_change % 3 == 0:
                 mode = "wop" if mode == "phi" else "phi"
-                rig.call("mode", mode=mode)
+                _try(rig, "mode", mode=mode)
             else:
-                rig.call("loa", percent=LOAS[n_change % len(LOAS)])
+                _try(rig, "loa", percent=LOAS[n_change % len(LOAS)])
             next_change += a.every
         if now >= next_line:
             st = rig.status()
@@ -139,7 +149,6 @@ def soak(rig: Rig, pid: int, a: argparse.Namespace) -> bool:
     if rss0 is None:
         rss0, fd0 = rss1, fd1
     tel = rig.status()["telemetry"]
-    rows = rig.telemetry(0)
     rc = rig.stop()
     ticks = _summary_ticks(rig.log_tail(5000))
     log = read_logs(sorted((rig.tmp / "telemetry").glob("*.msgpack")))
@@ -170,7 +179,6 @@ def soak(rig: Rig, pid: int, a: argparse.Namespace) -> bool:
           f"and cleared, {len(spurious)} unexpected")
     for s in spurious[:10]:
         print(f"    unexpected: {s}")
-    del rows
     floors = {"0 lost uncounted": lost == 0, "RSS growth < 1 MB": rss1 - rss0 < 1024,
               "no fd growth": fd1 <= fd0, "clean exit": rc == 0}
     for k, v in floors.items():
