@@ -20,14 +20,14 @@ import threading
 import time
 from collections import deque
 
-from ..transport.base import Received, TransportClosed
+from ..transport.base import FdReceiver, Received, TransportClosed
 
 OK = b"\r"
 ERR = b"\a"
 _HEX = set(b"0123456789abcdefABCDEF")
 
 
-class SlcanAdapterTransport:
+class SlcanAdapterTransport(FdReceiver):
     """The adapter side of an slcan link on a byte stream (e.g. a pty master), as a Transport
     for the simulator: receive() yields frames the host transmitted, send() puts frames from the
     board onto the host's line."""
@@ -91,43 +91,29 @@ class SlcanAdapterTransport:
             return b"F00\r"
         return ERR
 
-    def receive(self, timeout_s: float | None = None) -> Received | None:
-        if self._pending:
-            return self._pending.popleft()
-        if self._closed:
-            raise TransportClosed(f"{self.name}: closed")
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    def _read_available(self) -> None:
+        try:
+            chunk = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as e:
+            raise TransportClosed(f"{self.name}: {e}") from e
+        if not chunk:
+            raise TransportClosed(f"{self.name}: end of stream")
+        rx_ns = time.monotonic_ns()
+        self._buf += chunk
+        replies = bytearray()
         while True:
-            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-            ready, _, _ = select.select([self.fd], [], [], wait)
-            if ready:
-                try:
-                    chunk = os.read(self.fd, 4096)
-                except BlockingIOError:
-                    chunk = None
-                except OSError as e:
-                    raise TransportClosed(f"{self.name}: {e}") from e
-                if chunk == b"":
-                    raise TransportClosed(f"{self.name}: end of stream")
-                if chunk:
-                    rx_ns = time.monotonic_ns()
-                    self._buf += chunk
-                    replies = bytearray()
-                    while True:
-                        i = self._buf.find(b"\r")
-                        if i < 0:
-                            if len(self._buf) > 64:  # no command is this long: garbage
-                                self._buf.clear()
-                            break
-                        line = bytes(self._buf[:i]).strip(b"\n")
-                        del self._buf[:i + 1]
-                        replies += self._handle_line(line, rx_ns)
-                    if replies:
-                        self._write(bytes(replies))
-                    if self._pending:
-                        return self._pending.popleft()
-            if deadline is not None and time.monotonic() >= deadline:
-                return None
+            i = self._buf.find(b"\r")
+            if i < 0:
+                if len(self._buf) > 64:  # no command is this long: garbage
+                    self._buf.clear()
+                break
+            line = bytes(self._buf[:i]).strip(b"\n")
+            del self._buf[:i + 1]
+            replies += self._handle_line(line, rx_ns)
+        if replies:
+            self._write(bytes(replies))
 
     # adapter -> host ---------------------------------------------------------------------
     def send(self, can_id: int, data: bytes) -> None:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import select
+import time
+from collections import deque
 from typing import NamedTuple, Protocol
 
 
@@ -32,3 +35,38 @@ class Transport(Protocol):
     def stats(self) -> dict[str, int]: ...
 
     def close(self) -> None: ...
+
+
+class FdReceiver:
+    """receive() for transports over a byte-stream file descriptor.
+
+    Subclasses set ``fd``, ``name``, ``_pending`` (a deque of Received), ``_closed`` and
+    implement ``_read_available()``: read what the fd has and append complete frames.
+    """
+
+    fd: int
+    name: str
+    _pending: deque[Received]
+    _closed: bool
+
+    def _read_available(self) -> None:
+        raise NotImplementedError
+
+    def receive(self, timeout_s: float | None = None) -> Received | None:
+        if self._pending:
+            return self._pending.popleft()
+        if self._closed:
+            raise TransportClosed(f"{self.name}: closed")
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                ready, _, _ = select.select([self.fd], [], [], wait)
+            except (OSError, ValueError) as e:
+                raise TransportClosed(f"{self.name}: {e}") from e
+            if ready:
+                self._read_available()
+                if self._pending:
+                    return self._pending.popleft()
+            if deadline is not None and time.monotonic() >= deadline:
+                return None

@@ -19,7 +19,7 @@ from collections import deque
 from typing import Any
 
 from .. import framing
-from .base import Received, TransportClosed, TransportError
+from .base import FdReceiver, Received, TransportClosed, TransportError
 
 
 def open_pty_pair() -> tuple[int, int, str]:
@@ -34,7 +34,7 @@ def open_pty_pair() -> tuple[int, int, str]:
     return master, slave, os.ttyname(slave)
 
 
-class UartTransport:
+class UartTransport(FdReceiver):
     """Frames over a byte stream (serial port or pty), with CRC-16 framing and resync."""
 
     def __init__(self, fd: int, *, name: str = "uart", owner: Any = None,
@@ -82,25 +82,6 @@ class UartTransport:
                 except OSError as e:
                     raise TransportClosed(f"{self.name}: write failed: {e}") from e
         self._stats["frames_tx"] += 1
-
-    def receive(self, timeout_s: float | None = None) -> Received | None:
-        if self._pending:
-            return self._pending.popleft()
-        if self._closed:
-            raise TransportClosed(f"{self.name}: closed")
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                ready, _, _ = select.select([self.fd], [], [], wait)
-            except (OSError, ValueError) as e:
-                raise TransportClosed(f"{self.name}: {e}") from e
-            if ready:
-                self._read_available()
-                if self._pending:
-                    return self._pending.popleft()
-            if deadline is not None and time.monotonic() >= deadline:
-                return None
 
     def _read_available(self) -> None:
         try:
