@@ -7,13 +7,13 @@ import asyncio
 import dataclasses
 import json
 import math
-import signal
 import sys
 from pathlib import Path
 from typing import Any
 
 from . import __version__
 from .config import DEFAULT_CONFIG_PATH, Config, ConfigError, check_config_main, load_config
+from .signals import StopRequested, install_startup_handlers
 
 EXIT_CONFIG = 2
 EXIT_STARTUP = 3
@@ -89,12 +89,22 @@ def main(argv: list[str] | None = None) -> int:
     cfg = _override(cfg, args)
     from .runtime import Runtime, StartupError
 
+    # from here on no signal ends the process without the teardown (movexd/signals.py)
+    install_startup_handlers()
     try:
         rt = Runtime.build(cfg, args)
     except StartupError as e:
         print(f"movexd: {e}", file=sys.stderr)
         return e.exit_code
-    return asyncio.run(rt.serve())
+    except StopRequested as e:
+        print(f"movexd: {e}", file=sys.stderr)
+        return 0
+    try:
+        return asyncio.run(rt.serve())
+    except StopRequested as e:  # arrived before the loop's own handlers were in place
+        rt._teardown()
+        print(f"movexd: {e}", file=sys.stderr)
+        return 0
 
 
 def _override(cfg: Config, args: argparse.Namespace) -> Config:
@@ -135,5 +145,4 @@ def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> 
 
 
 if __name__ == "__main__":
-    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     raise SystemExit(main())

@@ -140,6 +140,21 @@ class LimitsConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PlausibilityConfig:
+    """Cross-checks of the sensors (movexd/plausibility.py says what each one catches)."""
+
+    freeze_ms: float = 150.0        # a hip position repeated bit-for-bit this long ...
+    motion_rad: float = 0.08        # ... while the other hip or phi moved this much: frozen
+    rate_window_ms: float = 40.0    # velocity integrated over this window must match the
+    rate_tolerance_rad: float = 0.03  # position change within this (+ a quarter of the change)
+    imu_repeat_samples: int = 5     # this many IMU samples in a row bit-identical: frozen IMU
+    psi_min_rad: float = -1.75      # pelvis angle phi - theta_r (0 at the standing
+    psi_max_rad: float = 0.80       # calibration; trunk forward is negative) stays within these
+    psi_rate_max_rad_s: float = 3.0  # |dphi - dtheta_r| beyond this ...
+    psi_rate_samples: int = 3       # ... for this many IMU samples running: they disagree
+
+
+@dataclass(frozen=True, slots=True)
 class RampsConfig:
     loa_rate_per_s: float = 0.20  # fraction per second (file: loa_rate_percent_per_s)
     mode_crossfade_s: float = 1.0
@@ -191,6 +206,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
+    plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
     ramps: RampsConfig = field(default_factory=RampsConfig)
     subject: SubjectConfig = field(default_factory=SubjectConfig)
     controllers: ControllersConfig = field(default_factory=ControllersConfig)
@@ -332,8 +348,8 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         data = {}
     if not isinstance(data, Mapping):
         raise ConfigError(source, [ConfigIssue("<top level>", data, "a mapping of sections")])
-    sections = ("link", "imu", "loop", "estimation", "limits", "ramps", "subject", "controllers",
-                "control", "telemetry", "log", "calibration")
+    sections = ("link", "imu", "loop", "estimation", "limits", "plausibility", "ramps",
+                "subject", "controllers", "control", "telemetry", "log", "calibration")
     r.unknown(data, "", sections)
 
     # link
@@ -430,6 +446,30 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         r.bad("limits.stale_joint_ms", limits.stale_joint_ms,
               f"at least two loop periods ({2 * period_ms:g} ms at {loop.rate_hz} Hz)")
 
+    pd = PlausibilityConfig()
+    names = tuple(PlausibilityConfig.__dataclass_fields__)
+    d = r.section(data, "plausibility", "", names)
+    pp = "plausibility."
+    plausibility = PlausibilityConfig(
+        freeze_ms=r.number(d, "freeze_ms", pp, pd.freeze_ms, 20.0, 2000.0, unit="ms"),
+        motion_rad=r.number(d, "motion_rad", pp, pd.motion_rad, 0.01, 1.0, unit="rad"),
+        rate_window_ms=r.number(d, "rate_window_ms", pp, pd.rate_window_ms, 10.0, 500.0,
+                                unit="ms"),
+        rate_tolerance_rad=r.number(d, "rate_tolerance_rad", pp, pd.rate_tolerance_rad, 0.005,
+                                    0.5, unit="rad"),
+        imu_repeat_samples=int(r.number(d, "imu_repeat_samples", pp, pd.imu_repeat_samples, 2,
+                                        100, integer=True, unit="samples")),
+        psi_min_rad=r.number(d, "psi_min_rad", pp, pd.psi_min_rad, -math.pi, 0.0, unit="rad"),
+        psi_max_rad=r.number(d, "psi_max_rad", pp, pd.psi_max_rad, 0.0, math.pi, unit="rad"),
+        psi_rate_max_rad_s=r.number(d, "psi_rate_max_rad_s", pp, pd.psi_rate_max_rad_s, 0.5,
+                                    20.0, unit="rad/s"),
+        psi_rate_samples=int(r.number(d, "psi_rate_samples", pp, pd.psi_rate_samples, 1, 100,
+                                      integer=True, unit="samples")),
+    )
+    if plausibility.rate_window_ms < 4 * 1e3 / loop.rate_hz:
+        r.bad("plausibility.rate_window_ms", plausibility.rate_window_ms,
+              f"at least four loop periods ({4e3 / loop.rate_hz:g} ms at {loop.rate_hz} Hz)")
+
     d = r.section(data, "ramps", "", ("loa_rate_percent_per_s", "mode_crossfade_s",
                                       "stop_fade_s"))
     ramps = RampsConfig(
@@ -484,8 +524,9 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     if r.errors:
         raise ConfigError(source, r.errors)
     return Config(link=link, imu=imu, loop=loop, estimation=estimation, limits=limits,
-                  ramps=ramps, subject=subject, controllers=controllers, control=control,
-                  telemetry=telemetry, log=log, calibration=calibration,
+                  plausibility=plausibility, ramps=ramps, subject=subject,
+                  controllers=controllers, control=control, telemetry=telemetry, log=log,
+                  calibration=calibration,
                   source=Path(source) if source != "<config>" else None)
 
 

@@ -41,6 +41,7 @@ from .controller import ControllerSpec
 from .estimation import LowPassDifferentiator
 from .imu import CalibrationError, ImuReader, ImuSample, MountingCalibration, phi_and_rate
 from .loop import DeadlineScheduler, Tick
+from .plausibility import SensorPlausibility
 from .safety import (
     FaultKind,
     Mode,
@@ -69,6 +70,8 @@ _RECENT = 2000  # telemetry samples kept for `movexctl monitor`
 _LINK_ERRORS = 8
 _LINK_WINDOW_NS = 100_000_000
 _LINK_EVERY = 10
+_CAL_INTERRUPTED = ("calibration not applied: the exoskeleton left mode off while it ran (now "
+                    "{mode}); the zeros must be taken disarmed. Disarm, stand still and repeat")
 
 
 @dataclass
@@ -154,6 +157,9 @@ class Daemon:
         cut = cfg.estimation.theta_velocity_cutoff_hz
         self.diff_l = LowPassDifferentiator(cut)
         self.diff_r = LowPassDifferentiator(cut)
+        self.plaus = SensorPlausibility(cfg.plausibility, self.period_ns,
+                                        round(1e9 / cfg.imu.rate_hz),
+                                        check_joint_rates=self.mcu_velocity)
         self.scheduler: DeadlineScheduler | None = None
         self.inbox: deque[tuple[Callable[[], Any], concurrent.futures.Future[Any]]] = deque()
         self.recent: deque[tuple[Any, ...]] = deque(maxlen=_RECENT)
@@ -304,6 +310,7 @@ class Daemon:
         js = c.joint_states
         latency = -1
         jump: tuple[FaultKind, str] | None = None
+        implausible: tuple[FaultKind, str] | None = None
         if js is not self._last_js and js is not None:
             self._last_js = js
             self._js_stale = 0
@@ -331,8 +338,12 @@ class Daemon:
                 self.dtheta_l = js.left.velocity_rad_s
                 self.dtheta_r = js.right.velocity_rad_s
             elif math.isfinite(th_l) and math.isfinite(th_r):
-                self.dtheta_l = self.diff_l.update(th_l, t_smp)
-                self.dtheta_r = self.diff_r.update(th_r, t_smp)
+                # raw positions: the estimate does not step when a calibration moves the zero
+                self.dtheta_l = self.diff_l.update(js.left.position_rad, t_smp)
+                self.dtheta_r = self.diff_r.update(js.right.position_rad, t_smp)
+            implausible = self.plaus.joint(js.left.position_rad, js.right.position_rad,
+                                           js.left.velocity_rad_s, js.right.velocity_rad_s,
+                                           t_smp, th_r)
             latency = js.rx_ns
         else:
             self._js_stale += 1
@@ -349,6 +360,7 @@ class Daemon:
 
         # --- IMU
         imu_valid = False
+        imu_implausible: tuple[FaultKind, str] | None = None
         if self.imu is not None:
             smp = self.imu.latest()
             if smp is not self._imu_last and smp is not None:
@@ -357,6 +369,11 @@ class Daemon:
                 if smp.valid:
                     self.phi, self.dphi = phi_and_rate(smp, self.cal.mounting)
                     imu_valid = True
+                    imu_implausible = self.plaus.imu((smp.quaternion, smp.angular_rate),
+                                                     self.phi, self.dphi, smp.recv_ns)
+                    if implausible is None and not self.plaus.imu_frozen and \
+                            self._js_stale < self.joint_stale_ticks:
+                        implausible = self.plaus.pelvis(self.phi, self.dphi)
                 else:
                     self.phi = self.dphi = math.nan
             else:
@@ -373,6 +390,12 @@ class Daemon:
                     bad = check_imu(self.phi, self.dphi, age, self.cfg.imu.stale_ms, s.limits)
                     if bad is not None:
                         self.trip(bad[0], bad[1], now)
+                    elif imu_implausible is not None:
+                        self.trip(imu_implausible[0], imu_implausible[1], now)
+        # a sensor that talks but no longer measures: judged while armed (a device on the
+        # bench may legitimately sit still while someone carries the IMU about)
+        if implausible is not None and s.fault is None and s.target_mode is not Mode.OFF:
+            self.trip(implausible[0], implausible[1], now)
 
         # --- controllers and the safety layer (the one place limits are applied)
         uwl = uwr = upl = upr = 0.0
@@ -438,12 +461,21 @@ class Daemon:
                 raise Refused(f"the MCU refused ARM: {Result(reply.result).name}")
 
             def mark() -> None:
+                # MCU armed first: should the safety layer refuse now (a fault since the
+                # request), the next tick sees it armed without cause and disarms it
                 self.mcu_armed = True
                 self.mcu_armed_ns = self.clock()
-                self.safety.arm()
+                self._arm_safety()
             await self.run_in_tick(mark)
         else:
-            await self.run_in_tick(self.safety.arm)
+            await self.run_in_tick(self._arm_safety)
+
+    def _arm_safety(self) -> None:
+        """In the tick: off -> zero. Arming starts a new context for the sensor cross-checks
+        (what the sensors did while the device lay on a bench proves nothing)."""
+        if self.safety.target_mode is Mode.OFF:
+            self.safety.arm()
+            self.plaus.reset()
 
     async def set_mode(self, mode: str) -> None:
         m = Mode(mode)
@@ -511,6 +543,8 @@ class Daemon:
         last_js = last_imu = None
         end = time.monotonic() + seconds
         while time.monotonic() < end:
+            if s.target_mode is not Mode.OFF or s.fault is not None:
+                raise Refused(_CAL_INTERRUPTED.format(mode=s.target_mode.value))
             js = self.client.joint_states
             if js is not None and js is not last_js:
                 last_js = js
@@ -542,6 +576,20 @@ class Daemon:
             except CalibrationError as e:
                 raise Refused(str(e)) from None
         cal = Calibration(zl, zr, mounting, f"standing calibration {time.strftime('%F %T')}")
+
+        def apply() -> None:
+            # judged here, where it takes effect: an arm or a fault may have come in meanwhile
+            if s.target_mode is not Mode.OFF or s.armed or s.fault is not None:
+                raise Refused(_CAL_INTERRUPTED.format(mode=s.target_mode.value))
+            old = self.cal
+            if self._prev_theta is not None:
+                # the encoder-jump reference moves with the zero: the next sample is compared
+                # in the new frame, so the check stays armed across the calibration
+                pl, pr = self._prev_theta
+                self._prev_theta = (pl + old.theta_zero_l - cal.theta_zero_l,
+                                    pr + old.theta_zero_r - cal.theta_zero_r)
+            self.cal = cal
+        await self.run_in_tick(apply)
         path = self.cfg.calibration.file
         saved = str(path)
         try:
@@ -551,13 +599,6 @@ class Daemon:
             os.replace(tmp, path)
         except OSError as e:
             saved = f"not saved ({e}); applies until restart"
-
-        def apply() -> None:
-            self.cal = cal
-            self._prev_theta = None
-            self.diff_l.reset()
-            self.diff_r.reset()
-        await self.run_in_tick(apply)
         return {"theta_zero_l_rad": zl, "theta_zero_r_rad": zr, "imu": self.imu is not None,
                 "saved": saved, "samples": {"joint": len(joints), "imu": len(imu)}}
 

@@ -12,7 +12,6 @@ import dataclasses
 import math
 import os
 import resource
-import signal
 import sys
 import threading
 import time
@@ -36,11 +35,15 @@ from .loop import ThreadTickSource, apply_realtime, helper_fifo
 from .safety import FaultKind
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
+from .signals import install_loop_handlers
+from .signals import name as signal_name
 
 TELEMETRY_MIN_INTERVAL_S = 0.05  # `telemetry` requests: 20 a second in all (monitor: 4)
 
 IMU_INJECTIONS = ("imu-stop", "imu-resume", "imu-nan", "imu-invalid", "imu-corrupt",
-                  "imu-mute", "imu-unmute")
+                  "imu-mute", "imu-unmute", "imu-freeze", "imu-unfreeze", "imu-flip",
+                  "imu-unflip")
+_IMU_COUNTED = ("imu-nan", "imu-invalid", "imu-corrupt")  # =N: packets to affect
 
 
 class StartupError(Exception):
@@ -69,14 +72,28 @@ class SimHardware:
             if self.imu is None:
                 raise ControlRefused("no simulated IMU in this configuration")
             name, _, arg = kind.partition("=")
-            n = int(arg) if arg else 1_000_000
-            action = {"imu-stop": lambda: self.imu.stop_stream(),
-                      "imu-resume": lambda: self.imu.resume_stream(),
-                      "imu-mute": lambda: self.imu.mute(),
-                      "imu-unmute": lambda: self.imu.mute(False),
-                      "imu-nan": lambda: self.imu.inject_nan(n),
-                      "imu-invalid": lambda: self.imu.inject_invalid(n),
-                      "imu-corrupt": lambda: self.imu.inject_corruption(n)}[name]
+            if arg and name not in _IMU_COUNTED:
+                raise ControlRefused(f"{name} takes no argument (got {arg!r}); only "
+                                     f"{', '.join(_IMU_COUNTED)} take =N packets")
+            try:
+                n = int(arg) if arg else 1_000_000
+            except ValueError:
+                n = -1
+            if not 1 <= n <= 1_000_000:
+                raise ControlRefused(f"{name}={arg}: N must be a whole number of packets from "
+                                     "1 to 1000000 (none: until further notice)")
+            imu = self.imu
+            action = {"imu-stop": imu.stop_stream,
+                      "imu-resume": imu.resume_stream,
+                      "imu-mute": imu.mute,
+                      "imu-unmute": lambda: imu.mute(False),
+                      "imu-nan": lambda: imu.inject_nan(n),
+                      "imu-invalid": lambda: imu.inject_invalid(n),
+                      "imu-corrupt": lambda: imu.inject_corruption(n),
+                      "imu-freeze": imu.freeze,
+                      "imu-unfreeze": lambda: imu.freeze(False),
+                      "imu-flip": imu.flip,
+                      "imu-unflip": lambda: imu.flip(False)}[name]
             action()
             return kind
         try:
@@ -156,6 +173,7 @@ class Runtime:
         self._ready_sent = False
         self._not_ready_logged = False
         self._telemetry_lock = asyncio.Lock()
+        self._signal_tasks: set[asyncio.Task[Any]] = set()
         self._telemetry_next = 0.0
 
     # ------------------------------------------------------------------ build
@@ -280,9 +298,15 @@ class Runtime:
                                 injections=stm32_inj).start()
         imu = imu_port = None
         if cfg.imu.enabled:
-            from .imu.sim import SimulatedImu
+            from .imu.sim import (
+                REALISTIC_ATTITUDE_NOISE_RAD,
+                REALISTIC_GYRO_NOISE_RAD_S,
+                SimulatedImu,
+            )
 
-            imu = SimulatedImu(gait, epoch_ns=gait_t0, baud=cfg.imu.baud, seed=1)
+            imu = SimulatedImu(gait, epoch_ns=gait_t0, baud=cfg.imu.baud, seed=1,
+                               attitude_noise_rad=REALISTIC_ATTITUDE_NOISE_RAD,
+                               gyro_noise_rad_s=REALISTIC_GYRO_NOISE_RAD_S)
             imu_port = imu.start_pty()
         self.sim = SimHardware(runner, imu, imu_port)
         self._imu_injections = imu_inj
@@ -338,8 +362,20 @@ class Runtime:
         assert d is not None and self.tick_source is not None
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, stop.set)
+
+        def on_stop(signum: int) -> None:
+            self.log.warning("signal", signal=signal_name(signum),
+                             effect="stopping: fade, disarm, close telemetry, remove the socket")
+            stop.set()
+
+        def on_disarm(signum: int) -> None:
+            self.log.warning("signal", signal=signal_name(signum),
+                             effect="disarm: fade to zero, mode off; the daemon keeps running")
+            task = loop.create_task(d.set_mode("off"))
+            self._signal_tasks.add(task)
+            task.add_done_callback(self._signal_tasks.discard)
+
+        install_loop_handlers(loop, on_stop, on_disarm)
         try:
             self.server = ControlServer(cfg.control.socket, self.handle, group=cfg.control.group)
             os.makedirs(os.path.dirname(os.path.abspath(cfg.control.socket)), exist_ok=True)

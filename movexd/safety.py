@@ -58,6 +58,10 @@ class FaultKind(StrEnum):
     HANDSHAKE = "handshake"      # protocol or schema mismatch
     OVERRUN = "overrun"          # N consecutive loop overruns
     LINK = "link"                # link lost or corrupted frames beyond tolerance
+    FROZEN_ENCODER = "frozen_encoder"  # a hip position held bit-for-bit while the body moves
+    RATE_MISMATCH = "rate_mismatch"    # a velocity (board or gyro) contradicts its position
+    FROZEN_IMU = "frozen_imu"          # IMU samples repeated bit-for-bit (only while PHI)
+    HIP_IMU_DISAGREE = "hip_imu_disagree"  # pelvis angle phi - theta_r implausible
     INTERNAL = "internal"        # a bug caught at run time
 
 

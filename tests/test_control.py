@@ -243,16 +243,59 @@ def test_flood_is_throttled_and_loop_keeps_ticking(sock_path):
     assert len(ticks) - n0 >= 0.5 * elapsed / 0.004, (len(ticks) - n0, elapsed)
 
 
-def test_connection_limit(sock_path):
-    with serve_in_thread(sock_path, FakeDaemon(), group=None, max_connections=2):
+def test_connection_limit_refuses_other_ops_but_a_stop_always_gets_through(sock_path):
+    daemon = FakeDaemon()
+    with serve_in_thread(sock_path, daemon, group=None, max_connections=2, max_overflow=2) as srv:
         held = [ControlClient(sock_path).connect() for _ in range(2)]
         for c in held:
             c.call("status")
         with ControlClient(sock_path) as extra, pytest.raises(ControlError) as e:
-            extra.call("status")
+            extra.call("loa", percent=10)
+        assert e.value.code == "busy" and "disarm" in e.value.message
+        # what an operator needs while every slot is held (8 `status --watch` windows, say)
+        daemon.handle("arm", {})
+        with ControlClient(sock_path) as c:
+            assert c.call("status")["mode"] == "zero"
+        with ControlClient(sock_path) as c:
+            c.call("disarm")
+        assert daemon.mode == "off"
+        daemon.handle("arm", {})
+        with ControlClient(sock_path) as c:
+            c.call("mode", mode="off")
+        assert daemon.mode == "off"
+        assert srv.stats["overflow_served"] == 3
+        # the overflow is bounded too: with its slots held, even a stop is busy (the signal
+        # and the e-stop remain; docs/operating.md)
+        waiting = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(2)]
+        for w in waiting:
+            w.connect(sock_path)
+        time.sleep(0.2)
+        with ControlClient(sock_path) as c, pytest.raises(ControlError) as e:
+            c.call("disarm")
         assert e.value.code == "busy"
+        for w in waiting:
+            w.close()
+        time.sleep(0.2)
+        with ControlClient(sock_path) as c:
+            c.call("disarm")
         for c in held:
             c.close()
+
+
+def test_a_stop_is_never_throttled(sock_path):
+    daemon = FakeDaemon()
+    with serve_in_thread(sock_path, daemon, group=None, rate_per_s=1.0, burst=1,
+                         global_rate_per_s=1.0) as srv, ControlClient(sock_path) as c:
+        c.call("status")
+        t0 = time.monotonic()
+        for _ in range(5):
+            c.call("disarm")
+            c.call("mode", mode="off")
+        assert srv.stats["throttled"] == 0
+        c.call("faults")
+        c.call("faults")
+        assert srv.stats["throttled"] >= 1
+        assert time.monotonic() - t0 < 5  # (bounded only so a regression cannot hang the suite)
 
 
 # -- a real second user -----------------------------------------------------------------

@@ -28,6 +28,10 @@ def sim_process():
             "+x,-z,+y",
             "--seed",
             "1",
+            "--noise",  # exact values: this checks the transport, not the sensor model
+            "0",
+            "--gyro-noise",
+            "0",
         ],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,

@@ -99,6 +99,7 @@ class _JointFaults:
     jumps: list[tuple[int, int]] | None = None  # (from t_ns, +counts)
     wire_angle_rad: float | None = None  # out-of-range angle reported instead of the real one
     wire_garbage_raw: int | None = None  # raw i16 position put on the wire (with a valid CRC)
+    velocity_sign: int = 1  # -1: the velocity field has the wrong sign (a firmware/wiring slip)
 
 
 class Stm32Model:
@@ -259,6 +260,11 @@ class Stm32Model:
         """Report angle_rad (e.g. beyond the range of motion) instead of the real angle."""
         for j in self._joints(joint):
             self._jf[j].wire_angle_rad = angle_rad
+
+    def inject_velocity_sign(self, sign: int, joint: str = "R") -> None:
+        """Report the velocity with this sign (-1: reversed against the position; 1: right)."""
+        for j in self._joints(joint):
+            self._jf[j].velocity_sign = -1 if sign < 0 else 1
 
     def inject_wire_garbage(self, raw: int | None = -32768, joint: str = "R") -> None:
         """Put a garbage raw position (default i16 min, 'NaN-like') on the wire, CRC valid."""
@@ -592,9 +598,9 @@ class Stm32Model:
         c_now = self._counts(joint, now_ns)
         c_old = self._counts(joint, now_ns - VELOCITY_WINDOW_NS)
         pos = c_now / COUNTS_PER_RAD
-        vel = (c_now - c_old) / COUNTS_PER_RAD / (VELOCITY_WINDOW_NS * 1e-9)
-        tau = self._measured[i]
         jf = self._jf[joint]
+        vel = jf.velocity_sign * (c_now - c_old) / COUNTS_PER_RAD / (VELOCITY_WINDOW_NS * 1e-9)
+        tau = self._measured[i]
         if jf.wire_angle_rad is not None:
             pos = jf.wire_angle_rad
         can_id = _JS_ID[joint]

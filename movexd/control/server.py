@@ -5,6 +5,11 @@ bounded: frames are size-checked from their header before being read, decoding i
 each connection is rate-limited (token bucket: a flooding client is slowed by back-pressure,
 not answered faster), the whole server shares a global rate, and concurrent connections
 are capped.
+
+A stop always gets through: ``disarm`` and ``mode off`` are never throttled, and when every
+connection slot is taken a further connection may still send one of them or a ``status`` (up to
+``max_overflow`` such connections at a time, one request each; anything else there is answered
+``busy``). ``status`` keeps its rate limit: a flood of it would cost the control tick.
 """
 
 from __future__ import annotations
@@ -38,6 +43,15 @@ from movexd.logging import get_logger
 __all__ = ["ControlServer", "Handler", "PeerCredentials", "resolve_group", "peer_groups"]
 
 _UCRED = struct.Struct("3i")  # struct ucred {pid_t pid; uid_t uid; gid_t gid;}
+
+
+def is_stop(op: str, args: Mapping[str, Any]) -> bool:
+    """A request that ends assistance: never throttled, served even with every slot taken."""
+    return op == "disarm" or (op == "mode" and args.get("mode") == "off")
+
+
+def _overflow_admits(op: str, args: Mapping[str, Any]) -> bool:
+    return op == "status" or is_stop(op, args)
 
 
 class Handler(Protocol):
@@ -133,12 +147,12 @@ class ControlServer:
                  group: str | None = "movex", mode: int = 0o660,
                  max_request_bytes: int = MAX_REQUEST_BYTES,
                  max_response_bytes: int = MAX_RESPONSE_BYTES,
-                 max_connections: int = 8,
+                 max_connections: int = 8, max_overflow: int = 8,
                  rate_per_s: float = 100.0, burst: int = 20,
                  global_rate_per_s: float = 500.0,
                  handler_timeout_s: float = 10.0,
                  frame_timeout_s: float = 5.0,
-                 idle_timeout_s: float = 600.0) -> None:
+                 idle_timeout_s: float = 60.0) -> None:
         self.path = os.fspath(path)
         fn = getattr(handler, "handle", handler)
         if not callable(fn):
@@ -149,6 +163,8 @@ class ControlServer:
         self.max_request_bytes = max_request_bytes
         self.max_response_bytes = max_response_bytes
         self.max_connections = max_connections
+        self.max_overflow = max_overflow
+        self._overflow = 0
         self.rate_per_s, self.burst = rate_per_s, burst
         self._global = _Bucket(global_rate_per_s, max(burst, 1) * 2)
         self.handler_timeout_s = handler_timeout_s
@@ -158,7 +174,7 @@ class ControlServer:
         self._conns: set[asyncio.Task[Any]] = set()
         self._log = get_logger("control")
         self.stats = {"connections": 0, "active": 0, "requests": 0, "errors": 0,
-                      "refused_peers": 0, "throttled": 0}
+                      "refused_peers": 0, "throttled": 0, "overflow_served": 0, "busy": 0}
 
     # -- lifecycle ---------------------------------------------------------------------
     async def start(self) -> None:
@@ -284,32 +300,67 @@ class ControlServer:
                 "permission_denied",
                 f"uid {cred.uid} is neither root nor a member of group {self.group_name!r}"))
             return
-        if self.stats["active"] > self.max_connections:
-            await self._send(writer, error_response(
-                "busy", f"too many control connections (limit {self.max_connections})"))
+        if self.stats["active"] - self._overflow > self.max_connections:
+            await self._overflow_session(reader, writer)
             return
         bucket = _Bucket(self.rate_per_s, self.burst)
         while True:
-            async with asyncio.timeout(self.idle_timeout_s):
-                header = await reader.readexactly(HEADER.size)
-            (length,) = HEADER.unpack(header)
-            if length > self.max_request_bytes:
-                # The stream cannot be resynchronised without reading the body: answer, close.
-                await self._send(writer, error_response(
-                    "too_large", f"request of {length} bytes exceeds the limit of "
-                                 f"{self.max_request_bytes} bytes"))
+            body = await self._read_frame(reader, writer, self.idle_timeout_s)
+            if body is None:
                 return
-            async with asyncio.timeout(self.frame_timeout_s):
-                body = await reader.readexactly(length)
-            delay = max(bucket.delay(), self._global.delay())
-            if delay > 0:
-                self.stats["throttled"] += 1
-                await asyncio.sleep(delay)
+            parsed = self._parse(body)
+            if not (isinstance(parsed, tuple) and is_stop(parsed[1], parsed[2])):
+                delay = max(bucket.delay(), self._global.delay())
+                if delay > 0:
+                    self.stats["throttled"] += 1
+                    await asyncio.sleep(delay)
             self.stats["requests"] += 1
-            await self._send(writer, await self._respond(body))
+            await self._send(writer, await self._respond(parsed))
 
-    async def _respond(self, body: bytes) -> dict[str, Any] | bytes:
-        """The encoded response frame (bytes) on success, an error map otherwise."""
+    async def _overflow_session(self, reader: asyncio.StreamReader,
+                                writer: asyncio.StreamWriter) -> None:
+        """Every slot is taken: one request, served only if it is a stop or a status."""
+        busy = (f"too many control connections (limit {self.max_connections}); only disarm, "
+                "mode off and status are served now")
+        if self._overflow >= self.max_overflow:
+            self.stats["busy"] += 1
+            await self._send(writer, error_response("busy", busy))
+            return
+        self._overflow += 1
+        try:
+            body = await self._read_frame(reader, writer, self.frame_timeout_s)
+            if body is None:
+                return
+            parsed = self._parse(body)
+            if isinstance(parsed, tuple) and _overflow_admits(parsed[1], parsed[2]):
+                self.stats["requests"] += 1
+                self.stats["overflow_served"] += 1
+                await self._send(writer, await self._respond(parsed))
+            else:
+                self.stats["busy"] += 1
+                req_id = parsed[0] if isinstance(parsed, tuple) else None
+                await self._send(writer, error_response("busy", busy, req_id))
+        finally:
+            self._overflow -= 1
+
+    async def _read_frame(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                          wait_s: float) -> bytes | None:
+        """The next request body; None (after telling the client) if it is too large."""
+        async with asyncio.timeout(wait_s):
+            header = await reader.readexactly(HEADER.size)
+        (length,) = HEADER.unpack(header)
+        if length > self.max_request_bytes:
+            # The stream cannot be resynchronised without reading the body: answer, close.
+            await self._send(writer, error_response(
+                "too_large", f"request of {length} bytes exceeds the limit of "
+                             f"{self.max_request_bytes} bytes"))
+            return None
+        async with asyncio.timeout(self.frame_timeout_s):
+            return await reader.readexactly(length)
+
+    @staticmethod
+    def _parse(body: bytes) -> tuple[Any, str, dict[str, Any]] | dict[str, Any]:
+        """(request id, op, args) of a valid request, or the error response for it."""
         try:
             request = decode(body)
         except Exception as exc:
@@ -321,6 +372,14 @@ class ControlServer:
             op, args = validate_request(request)
         except SchemaError as exc:
             return error_response(exc.code, exc.message, req_id)
+        return req_id, op, args
+
+    async def _respond(self, parsed: tuple[Any, str, dict[str, Any]] | dict[str, Any]
+                       ) -> dict[str, Any] | bytes:
+        """The encoded response frame (bytes) on success, an error map otherwise."""
+        if not isinstance(parsed, tuple):
+            return parsed
+        req_id, op, args = parsed
         try:
             result = self._handle(op, args)
             if inspect.isawaitable(result):

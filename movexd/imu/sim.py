@@ -75,6 +75,15 @@ class Faults:
     corrupt_packets: int = 0  # one byte changed per packet
     dropout_prob: float = 0.0
     corrupt_prob: float = 0.0
+    frozen: bool = False  # attitude and rate repeat the last values bit-for-bit (stuck filter)
+    flipped: bool = False  # sensor turned 180° about the thigh axis: phi and its rate negated
+
+
+# A live 3DM-CX5-25 is never bit-for-bit quiet: its gyro noise density (0.005 °/s/√Hz in its
+# data sheet) is ~1.4e-3 rad/s RMS at a 500 Hz output. `movexd --sim` and `movex-sim imu`
+# default to these, so that a stuck filter (identical samples) is something only a fault makes.
+REALISTIC_GYRO_NOISE_RAD_S = 1.4e-3
+REALISTIC_ATTITUDE_NOISE_RAD = 1e-4
 
 
 @dataclass
@@ -143,6 +152,7 @@ class SimulatedImu:
         self.faults = Faults(dropout_prob=dropout_prob, corrupt_prob=corrupt_prob)
         self.stats = SimStats()
         self._rng = random.Random(seed)
+        self._last_qr: tuple[tuple[float, float, float, float], tuple[float, ...]] | None = None
         self._state = _DeviceState(baud=baud)
         if power_on_rate_hz:
             dec = max(1, filter_base_rate_hz // power_on_rate_hz)
@@ -223,6 +233,14 @@ class SimulatedImu:
     def inject_corruption(self, packets: int = 1) -> None:
         self.faults.corrupt_packets += packets
 
+    def freeze(self, frozen: bool = True) -> None:
+        """Attitude and rate stop changing (packets keep coming, timestamps advance)."""
+        self.faults.frozen = frozen
+
+    def flip(self, flipped: bool = True) -> None:
+        """As if the sensor were strapped on reversed: phi and dphi change sign."""
+        self.faults.flipped = flipped
+
     @property
     def baud(self) -> int:
         return self._state.baud
@@ -240,14 +258,21 @@ class SimulatedImu:
     def attitude(self, t_s: float) -> tuple[Mat3, tuple[float, float, float]]:
         """(R sensor->NED, angular rate in sensor axes) at gait time t_s, noise-free."""
         g = self.gait.sample(t_s)
+        phi, dphi = (-g.phi, -g.dphi) if self.faults.flipped else (g.phi, g.dphi)
         # Thigh frame in the world: heading about down, then flexion phi about the thigh's y.
-        r_wt = euler_to_matrix(0.0, g.phi, self._heading)
+        r_wt = euler_to_matrix(0.0, phi, self._heading)
         # v_world = R_wt v_thigh and v_thigh = R_ts v_sensor.
         r_ws = matmul(r_wt, self.mounting.r_thigh_from_sensor)
-        omega_s = matvec(transpose(self.mounting.r_thigh_from_sensor), (0.0, g.dphi, 0.0))
+        omega_s = matvec(transpose(self.mounting.r_thigh_from_sensor), (0.0, dphi, 0.0))
         return r_ws, omega_s
 
     def _noisy(self, t_s: float) -> tuple[tuple[float, float, float, float], tuple[float, ...]]:
+        if self.faults.frozen and self._last_qr is not None:
+            return self._last_qr
+        self._last_qr = qr = self._fresh(t_s)
+        return qr
+
+    def _fresh(self, t_s: float) -> tuple[tuple[float, float, float, float], tuple[float, ...]]:
         r_ws, omega = self.attitude(t_s)
         if self.attitude_noise_rad:
             n = self.attitude_noise_rad
@@ -617,7 +642,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
         prog="movex-sim imu",
         description="Simulated 3DM-CX5-25 IMU on a pseudo-terminal. Prints the device path, "
         "then serves until SIGTERM. Stdin accepts fault commands, one per line: stop, resume, "
-        "mute, unmute, nan N, invalid N, corrupt N.",
+        "mute, unmute, nan N, invalid N, corrupt N, freeze, unfreeze, flip, unflip.",
     )
     p.add_argument(
         "--baud",
@@ -652,8 +677,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="sensor axes pointing forward, right, distal (default +x,+y,+z)",
     )
     p.add_argument("--heading-deg", type=float, default=0.0)
-    p.add_argument("--noise", type=float, default=0.0, metavar="RAD", help="attitude noise SD")
-    p.add_argument("--gyro-noise", type=float, default=0.0, metavar="RAD_S")
+    p.add_argument("--noise", type=float, default=REALISTIC_ATTITUDE_NOISE_RAD, metavar="RAD",
+                   help="attitude noise SD (default %(default)g, a real sensor's; 0: none)")
+    p.add_argument("--gyro-noise", type=float, default=REALISTIC_GYRO_NOISE_RAD_S,
+                   metavar="RAD_S", help="gyro noise SD (default %(default)g; 0: none)")
     p.add_argument("--gyro-bias", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar="RAD_S")
     p.add_argument(
         "--dropout",
@@ -692,6 +719,10 @@ def _stdin_commands(sim: SimulatedImu, done: threading.Event) -> None:
             "nan": functools.partial(sim.inject_nan, n),
             "invalid": functools.partial(sim.inject_invalid, n),
             "corrupt": functools.partial(sim.inject_corruption, n),
+            "freeze": sim.freeze,
+            "unfreeze": lambda: sim.freeze(False),
+            "flip": sim.flip,
+            "unflip": lambda: sim.flip(False),
         }
         act = actions.get(verb)
         if act is None:
