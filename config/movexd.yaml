@@ -54,6 +54,18 @@ limits:                      # applied in one place (movexd/safety.py), after th
   max_velocity_rad_s: 12.0   # 0.5..50: faster (an encoder jump) is a fault
   stale_joint_ms: 10.0       # 1..100, at least two periods: older joint state is a fault
 
+plausibility:                # sensors that talk but no longer measure (movexd/plausibility.py);
+                             # judged while armed, each a latched fault (docs/daemon.md)
+  freeze_ms: 150             # 20..2000: a hip position repeated bit-for-bit this long ...
+  motion_rad: 0.08           # 0.01..1: ... while the other hip or phi moved this much: frozen
+  rate_window_ms: 40         # 10..500: the velocity integrated over this window must match ...
+  rate_tolerance_rad: 0.03   # 0.005..0.5: ... the position change within this + 25 % of it
+  imu_repeat_samples: 5      # 2..100: IMU samples in a row with identical attitude and rate
+  psi_min_rad: -1.75         # pelvis angle phi - theta_r, 0 at the standing calibration
+  psi_max_rad: 0.80          #   (trunk forward negative): outside these the IMU and hip disagree
+  psi_rate_max_rad_s: 3.0    # 0.5..20: |dphi - dtheta_r| beyond this ...
+  psi_rate_samples: 3        # ... for this many IMU samples running: they disagree
+
 ramps:                       # the wearer never feels a step
   loa_rate_percent_per_s: 20 # 1..100: LOA follows its set point at this rate (0 -> 60 % in 3 s)
   mode_crossfade_s: 1.0      # 0.05..10: a mode change cross-fades the controller outputs this long

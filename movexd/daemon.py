@@ -107,6 +107,40 @@ def load_calibration(path: Path, configured: MountingCalibration) -> tuple[Calib
         return Calibration(mounting=configured), f"ignored calibration file {path}: {e}"
 
 
+class _CalSamples:
+    """A calibration's sampling window, filled by the tick (tick thread only)."""
+
+    __slots__ = ("left", "joints", "imu", "interrupted", "_finish")
+
+    def __init__(self, ticks: int, finish: Callable[[_CalSamples], None]) -> None:
+        self.left = ticks
+        self.joints: list[tuple[float, float]] = []
+        self.imu: list[ImuSample] = []
+        self.interrupted = False
+        self._finish: Callable[[_CalSamples], None] | None = finish
+
+    def tick(self, js: Any, smp: ImuSample | None, leaving_off: bool) -> bool:
+        """One tick's samples; True once the window is over (full, or left mode off)."""
+        if self._finish is None:
+            return True
+        if js is not None:
+            self.joints.append((js.left.position_rad, js.right.position_rad))
+        if smp is not None:
+            self.imu.append(smp)
+        self.left -= 1
+        self.interrupted = self.interrupted or leaving_off
+        if self.left <= 0 or self.interrupted:
+            finish, self._finish = self._finish, None
+            finish(self)
+            return True
+        return False
+
+
+def _settle(fut: asyncio.Future[Any], value: Any) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
 class BenchRecorder:
     """Preallocated per-tick timings for `make bench` (off unless asked for)."""
 
@@ -191,6 +225,7 @@ class Daemon:
         self.fault_log: list[dict[str, Any]] = []
         self._link_errs: deque[tuple[int, int]] = deque()  # (t_ns, corrupted frames so far)
         self._mcu_cleared_ns = 0  # receive time of the MCU's last CLEAR reply
+        self._cal_window: _CalSamples | None = None  # a standing calibration collecting
 
     # ------------------------------------------------------------------ requests to the tick
     def post(self, fn: Callable[[], Any]) -> concurrent.futures.Future[Any]:
@@ -397,6 +432,13 @@ class Daemon:
         if implausible is not None and s.fault is None and s.target_mode is not Mode.OFF:
             self.trip(implausible[0], implausible[1], now)
 
+        cw = self._cal_window
+        if cw is not None and cw.tick(self._last_js if latency >= 0 else None,
+                                      self._imu_last if imu_valid and self._imu_stale == 0
+                                      else None,
+                                      s.target_mode is not Mode.OFF or s.fault is not None):
+            self._cal_window = None
+
         # --- controllers and the safety layer (the one place limits are applied)
         uwl = uwr = upl = upr = 0.0
         if s.fault is None:
@@ -457,6 +499,9 @@ class Daemon:
                 reply = await asyncio.wait_for(asyncio.wrap_future(fut), 1.0)
             except TimeoutError:
                 raise Refused("the MCU did not answer ARM within 1 s") from None
+            except RequestError as e:
+                raise Refused(f"the MCU did not answer ARM ({e}); check the link to the "
+                              "motor board") from None
             if reply.result != Result.OK:
                 raise Refused(f"the MCU refused ARM: {Result(reply.result).name}")
 
@@ -500,6 +545,9 @@ class Daemon:
                 reply = await asyncio.wait_for(asyncio.wrap_future(c.submit(Op.CLEAR)), 1.0)
             except TimeoutError:
                 raise Refused("the MCU did not answer CLEAR within 1 s") from None
+            except RequestError as e:
+                raise Refused(f"the MCU did not answer CLEAR ({e}); the fault stays latched: "
+                              "check the link to the motor board") from None
             if reply.result != Result.OK:
                 raise Refused(f"the MCU refused CLEAR: {Result(reply.result).name} "
                               "(the cause is still present)")
@@ -538,23 +586,25 @@ class Daemon:
             raise Refused("calibrate only in mode off (disarmed); the subject stands still")
         if s.fault is not None:
             raise Refused(f"faulted ({s.fault.kind.value}); clear first")
-        joints: list[tuple[float, float]] = []
-        imu: list[ImuSample] = []
-        last_js = last_imu = None
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            if s.target_mode is not Mode.OFF or s.fault is not None:
-                raise Refused(_CAL_INTERRUPTED.format(mode=s.target_mode.value))
-            js = self.client.joint_states
-            if js is not None and js is not last_js:
-                last_js = js
-                joints.append((js.left.position_rad, js.right.position_rad))
-            if self.imu is not None:
-                smp = self.imu.latest()
-                if smp is not None and smp is not last_imu:
-                    last_imu = smp
-                    imu.append(smp)
-            await asyncio.sleep(0.01)
+        if self._cal_window is not None:
+            raise Refused("a calibration is already running; wait for its result")
+        # the samples are taken by the tick itself, one per new joint pair and IMU sample, for
+        # a window counted in ticks: exactly what the controller sees, on the daemon's clock
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[_CalSamples] = loop.create_future()
+        window = _CalSamples(max(1, round(seconds / self.period_s)),
+                             lambda c: loop.call_soon_threadsafe(_settle, done, c))
+        await self.run_in_tick(lambda: setattr(self, "_cal_window", window))
+        try:
+            got = await asyncio.wait_for(done, seconds * 3 + 1.0)
+        except TimeoutError:
+            raise Refused("the control loop did not collect the calibration samples (loop "
+                          "stalled?)") from None
+        finally:  # (the tick ends a full window itself; this ends one given up on)
+            self.post(lambda: self._end_cal_window(window))
+        if got.interrupted:
+            raise Refused(_CAL_INTERRUPTED.format(mode=s.target_mode.value))
+        joints, imu = got.joints, got.imu
         if len(joints) < 10:
             raise Refused(f"calibration needs joint states; got {len(joints)} in {seconds} s")
         spread = max(max(j[i] for j in joints) - min(j[i] for j in joints) for i in (0, 1))
@@ -601,6 +651,10 @@ class Daemon:
             saved = f"not saved ({e}); applies until restart"
         return {"theta_zero_l_rad": zl, "theta_zero_r_rad": zr, "imu": self.imu is not None,
                 "saved": saved, "samples": {"joint": len(joints), "imu": len(imu)}}
+
+    def _end_cal_window(self, window: _CalSamples) -> None:
+        if self._cal_window is window:
+            self._cal_window = None
 
     # ------------------------------------------------------------------ views
     def status(self) -> dict[str, Any]:

@@ -26,9 +26,11 @@ from . import __version__
 from .config import Config
 from .control import ControlServer
 from .control import Refused as ControlRefused
+from .control.server import socket_in_use
 from .controller import ControllerFileError, ControllerSpec, load_controller
 from .daemon import BenchRecorder, Daemon, load_calibration
 from .imu import ImuError, MountingCalibration
+from .instance import DeviceLocks, InstanceLocked, device_key, lock_dir
 from .logging import configure as configure_logging
 from .logging import get_logger
 from .loop import ThreadTickSource, apply_realtime, helper_fifo
@@ -37,6 +39,7 @@ from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
 from .signals import install_loop_handlers
 from .signals import name as signal_name
+from .units import shown
 
 TELEMETRY_MIN_INTERVAL_S = 0.05  # `telemetry` requests: 20 a second in all (monitor: 4)
 
@@ -170,7 +173,9 @@ class Runtime:
         self.started_ns = time.monotonic_ns()
         self.exit_code = 0
         self.grant: Any = None
+        self.locks: DeviceLocks | None = None
         self._ready_sent = False
+        self._mcu_answered = False
         self._not_ready_logged = False
         self._telemetry_lock = asyncio.Lock()
         self._signal_tasks: set[asyncio.Task[Any]] = set()
@@ -189,8 +194,39 @@ class Runtime:
             raise
         return rt
 
+    def _take_locks(self) -> DeviceLocks:
+        """Before any hardware is touched: this daemon's devices and socket are its own."""
+        cfg, args = self.cfg, self.args
+        sock = os.path.abspath(cfg.control.socket)
+        resources = [f"control socket {sock}"]
+        if not args.sim:  # --sim's simulators live inside this process
+            link = cfg.link
+            if link.kind == "uart":
+                resources.append(f"UART {device_key(link.uart.port)}")
+            elif link.can.interface == "slcan":
+                resources.append(f"CAN adapter {device_key(link.can.channel)}")
+            elif link.can.interface != "virtual":
+                resources.append(f"CAN {link.can.interface}:{link.can.channel}")
+            if cfg.imu.enabled:
+                resources.append(f"IMU {device_key(cfg.imu.port)}")
+        try:
+            locks = DeviceLocks(lock_dir(sock)).acquire(resources)
+            # a daemon older than these locks, or one with its lock directory elsewhere
+            if socket_in_use(sock):
+                locks.close()
+                raise StartupError(f"another daemon is already serving {sock}; nothing was "
+                                   "sent to the hardware")
+        except InstanceLocked as e:
+            raise StartupError(str(e)) from None
+        except (OSError, FileExistsError) as e:
+            raise StartupError(f"cannot take the device locks: {e}") from None
+        for note in locks.notes:
+            self.log.warning("device_lock", note=note)
+        return locks
+
     def _build(self, specs: dict[str, ControllerSpec]) -> None:
         cfg, args = self.cfg, self.args
+        self.locks = self._take_locks()
         gait_t0 = time.monotonic_ns()
         if args.sim:
             transport = self._start_sim(gait_t0)
@@ -201,6 +237,7 @@ class Runtime:
             transport = self._open_link()
         self.client = client = Stm32Client(transport).start()
         handshake_error = None
+        self._mcu_answered = False
         try:
             ident = client.handshake(timeout_s=2.0)
             client.set_config(codec.Param.CMD_TIMEOUT_MS, cfg.link.command_timeout_ms)
@@ -210,6 +247,9 @@ class Runtime:
                           command_timeout_ms=cfg.link.command_timeout_ms)
         except (HandshakeError, RequestError) as e:
             handshake_error = str(e)
+            # a board that answered with another version or schema is up; one that did not
+            # answer at all may not be (see _not_ready)
+            self._mcu_answered = isinstance(e, HandshakeError)
             self.log.error("mcu_handshake_failed", error=handshake_error, link=transport.name)
 
         # IMU
@@ -463,11 +503,14 @@ class Runtime:
                 next_line += interval
 
     def _not_ready(self) -> str | None:
-        """Why READY=1 is withheld: the MCU handshake and a configured IMU must be up."""
+        """Why READY=1 is withheld: the board must have answered the handshake and a configured
+        IMU must stream. A board that answered with a version or schema mismatch counts as up:
+        the daemon then runs with the handshake fault latched, refuses to arm, and says why in
+        `movexctl status` and STATUS= (a restart cannot cure a mismatch; docs/operating.md)."""
         c, d = self.client, self.daemon
         if c is None or d is None:
             return "starting"
-        if not c.handshake_ok:
+        if not c.handshake_ok and not self._mcu_answered:
             return ("no MCU handshake (" + (c.handshake_error or "not connected")
                     + "); movexctl clear retries")
         if self.cfg.imu.enabled and d.imu is None:
@@ -567,6 +610,9 @@ class Runtime:
         if self.sim is not None:
             self.sim.stop()
             self.sim = None
+        if self.locks is not None:  # last: the devices are left alone by now
+            self.locks.close()
+            self.locks = None
 
     # ------------------------------------------------------------------ control requests
     async def handle(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -588,19 +634,21 @@ class Runtime:
                 await d.set_mode("off")
                 return {"mode": "off", "message": "disarming: torque fades to zero"}
             if op == "loa":
-                pct = float(args["percent"])
-                if pct > s.limits.loa_max * 100 + 1e-9:  # say it in percent, as it was asked
-                    raise ControlRefused(f"LOA {pct:g} % is above the configured maximum of "
-                                         f"{s.limits.loa_max * 100:g} % "
+                pct = float(args["percent"]) + 0.0  # -0 is 0
+                lmax = s.limits.loa_max
+                if pct > lmax * 100:  # judged in percent, as it was asked
+                    raise ControlRefused(f"LOA {shown(pct, '%')} is above the configured "
+                                         f"maximum of {shown(lmax * 100, '%')} "
                                          "(limits.loa_max_percent)")
-                await d.run_in_tick(lambda: s.request_loa(pct / 100.0))
+                # pct/100 can land one rounding step above the maximum it equals
+                await d.run_in_tick(lambda: s.request_loa(min(pct / 100.0, lmax)))
                 return {"loa_target_percent": pct,
-                        "message": f"LOA target {pct:g} % (ramping at "
-                                   f"{self.cfg.ramps.loa_rate_per_s * 100:g} %/s)"}
+                        "message": f"LOA target {shown(pct, '%')} (ramping at "
+                                   f"{shown(self.cfg.ramps.loa_rate_per_s * 100, '%/s')})"}
             if op == "mass":
-                kg = float(args["kg"])
+                kg = float(args["kg"]) + 0.0
                 await d.run_in_tick(lambda: s.set_body_mass(kg))
-                return {"mass_kg": kg, "message": f"body mass {kg:g} kg"}
+                return {"mass_kg": kg, "message": f"body mass {shown(kg, 'kg')}"}
             if op == "clear":
                 r = await d.clear()
                 return {**r, "mode": "off", "message": "fault cleared; mode off (arm again)"

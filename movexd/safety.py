@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 from .config import ACTUATOR_TORQUE_RATING_NM, LimitsConfig, RampsConfig
+from .units import shown
 
 _isfinite = math.isfinite
 
@@ -264,14 +265,18 @@ class SafetyLayer:
         self.target_mode = Mode.OFF
 
     def request_loa(self, loa: float) -> None:
+        """LOA as a fraction (0.35 = 35 %); refusals say it in percent, as it was asked."""
         lmax = self.limits.loa_max
-        if not (isinstance(loa, (int, float)) and _isfinite(loa)) or not 0.0 <= loa <= lmax:
-            raise Refused(f"LOA {loa!r} outside 0..{lmax * 100:g} % (limits.loa_max_percent)")
-        self.loa_target = float(loa)
+        if not (isinstance(loa, (int, float)) and not isinstance(loa, bool) and _isfinite(loa)) \
+                or not 0.0 <= loa <= lmax:
+            pct = loa * 100 if isinstance(loa, (int, float)) else loa
+            raise Refused(f"LOA {shown(pct, '%')} is outside 0..{shown(lmax * 100, '%')} "
+                          "(limits.loa_max_percent)")
+        self.loa_target = float(loa) + 0.0
 
     def set_body_mass(self, kg: float) -> None:
         if not (isinstance(kg, (int, float)) and _isfinite(kg)) or not 20.0 <= kg <= 150.0:
-            raise Refused(f"body mass {kg!r} kg outside 20..150 kg")
+            raise Refused(f"body mass {shown(kg, 'kg')} is outside 20..150 kg")
         if self.w_wop > 0.0 or self.w_phi > 0.0 or self.target_mode in (Mode.WOP, Mode.PHI):
             raise Refused("body mass can change only while not assisting (mode off or zero)")
         self.body_mass_kg = float(kg)

@@ -3,6 +3,7 @@ cross-checks per mode, and requests judged where they take effect."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 import pytest
@@ -21,6 +22,15 @@ def rig():
     r.close()
 
 
+def ticks_to_fault(r: TickRig, limit: int) -> int:
+    """Ticks run until a fault latched (limit if none did)."""
+    for n in range(1, limit + 1):
+        r.step()
+        if r.fault():
+            return n
+    return limit
+
+
 def assisting(r: TickRig, mode: str) -> None:
     r.step(5)
     r.request(r.d.set_mode(mode))
@@ -33,15 +43,12 @@ def test_a_frozen_hip_encoder_zeroes_the_torque_in_wop(rig, side):
     assisting(rig, "wop")
     g = rig.gait.sample(rig.k * rig.period_ns / 1e9)
     rig.frozen[side] = round((g.theta_l if side == "l" else g.theta_r) * 1e4) / 1e4
-    for i in range(200):
-        rig.step()
-        if rig.fault():
-            break
+    n = ticks_to_fault(rig, 200)
     assert rig.fault() == "frozen_encoder"
     assert f"theta_{side}" in rig.d.safety.fault.detail
     # the 150 ms window (counted from the last sample that moved), plus the wait for enough
     # motion elsewhere
-    assert 74 <= i + 1 <= 75 + 40
+    assert 74 <= n <= 75 + 40
     assert rig.torque == (0.0, 0.0) and rig.client.sent[-1][:2] == (0.0, 0.0)
     assert "DISARM" in rig.client.requests
 
@@ -53,10 +60,7 @@ def test_a_frozen_encoder_while_disarmed_is_not_a_fault_and_arming_starts_afresh
     assert rig.fault() is None  # on a bench nobody wears it: nothing to judge
     rig.request(rig.d.set_mode("wop"))
     arm_k = rig.k
-    for _ in range(200):
-        rig.step()
-        if rig.fault():
-            break
+    ticks_to_fault(rig, 200)
     assert rig.fault() == "frozen_encoder"
     assert rig.k - arm_k >= 70  # the run counts from the arming (~75), not from the bench (0)
 
@@ -73,11 +77,8 @@ def test_a_frozen_imu_stops_phi_but_not_wop(rig):
     rig.step(600)
     assert rig.fault() is None
     model.freeze()
-    for i in range(50):
-        rig.step()
-        if rig.fault():
-            break
-    assert rig.fault() == "frozen_imu" and i <= rig.cfg.plausibility.imu_repeat_samples + 1
+    n = ticks_to_fault(rig, 50)
+    assert rig.fault() == "frozen_imu" and n <= rig.cfg.plausibility.imu_repeat_samples + 2
     assert rig.torque == (0.0, 0.0)
 
 
@@ -88,14 +89,27 @@ def test_a_reversed_imu_is_a_disagreement_even_in_wop(rig):
     assert rig.fault() == "hip_imu_disagree"
 
 
+def until_apply_posted(r: TickRig) -> None:
+    """Tick until the calibration's sampling is over and its apply waits in the inbox."""
+    started = False
+    for _ in range(500):
+        r.loop.run_until_complete(asyncio.sleep(0))
+        started = started or r.d._cal_window is not None
+        if started and r.d._cal_window is None and r.d.inbox:
+            return
+        r.step()
+    raise AssertionError("the calibration never posted its apply")
+
+
 def test_calibrate_then_arm_at_once_is_not_applied(tmp_path):
     cal_file = tmp_path / "calibration.json"
     r = TickRig(config(calibration={"file": cal_file}, **LOA), StillStance(0.05, 0.04, 0.02))
     r.step(5)
     cal = r.start(r.d.calibrate(seconds=0.2))
-    r.until(r.start(r.d.set_mode("wop")), pace_s=0.002)  # 0.2 s later: armed mid-calibration
+    r.step(100)  # 0.2 s later: armed mid-calibration
+    r.until(r.start(r.d.set_mode("wop")))
     with pytest.raises(Refused, match="calibration not applied"):
-        r.until(cal, pace_s=0.002)
+        r.until(cal)
     assert r.d.cal.theta_zero_l == 0.0 and r.d.cal.theta_zero_r == 0.0
     assert not cal_file.exists()
     assert r.d.safety.target_mode is Mode.WOP and r.fault() is None
@@ -109,12 +123,8 @@ def test_calibration_judged_at_the_tick_that_applies_it(tmp_path):
     r = TickRig(config(calibration={"file": cal_file}, **LOA), StillStance(0.05, 0.04, 0.02))
     r.step(5)
     cal = r.start(r.d.calibrate(seconds=0.1))
-    for _ in range(2000):
-        r.loop.run_until_complete(__import__("asyncio").sleep(0.002))
-        if r.d.inbox:  # the apply is posted: put the arm ahead of it in this tick
-            break
-        r.step()
-    apply = r.d.inbox.popleft()
+    until_apply_posted(r)
+    apply = r.d.inbox.pop()  # put an arm ahead of it, in this same tick
     r.d.post(r.d.safety.arm)
     r.d.inbox.append(apply)
     r.step()
@@ -129,11 +139,7 @@ def test_the_encoder_jump_check_stays_armed_across_an_applied_calibration(tmp_pa
     r = TickRig(config(calibration={"file": cal_file}, **LOA), StillStance(0.05, 0.04, 0.02))
     r.step(5)
     cal = r.start(r.d.calibrate(seconds=0.1))
-    for _ in range(2000):
-        r.loop.run_until_complete(__import__("asyncio").sleep(0.002))
-        if r.d.inbox:
-            break
-        r.step()
+    until_apply_posted(r)
     r.offset["r"] = 0.5  # the encoder slips in the very sample the new zeros first apply to
     r.step()
     result = r.until(cal)
@@ -147,8 +153,32 @@ def test_an_applied_calibration_moves_theta_without_a_jump_fault(tmp_path):
     r = TickRig(config(calibration={"file": tmp_path / "c.json"}, **LOA),
                 StillStance(0.30, -0.25, 0.1))
     r.step(5)
-    r.request(r.d.calibrate(seconds=0.1), pace_s=0.002)
+    r.request(r.d.calibrate(seconds=0.1))
     r.step(20)
     assert r.fault() is None
     assert abs(r.d.theta_l) < 1e-3 and abs(r.d.theta_r) < 1e-3
     r.close()
+
+
+def test_clear_with_the_board_unreachable_is_refused_with_the_reason(rig):
+    from concurrent.futures import Future
+
+    from firmware_protocol.client import RequestTimeout, Status
+    from firmware_protocol.codec import Fault, Op, State
+
+    assisting(rig, "wop")
+    rig.client.status = Status(State.FAULT, Fault.OVERTEMP, (Fault.OVERTEMP,), 0, 0, 1, rig.t_ns)
+    rig.step(2)
+    assert rig.fault() == "mcu_fault"
+
+    def unreachable(op, param=0, value=0):
+        fut: Future = Future()
+        fut.set_exception(RequestTimeout(f"{Op(op).name}: no reply after 8 attempts", Op(op)))
+        return fut
+    rig.client.submit = unreachable
+    with pytest.raises(Refused, match="did not answer CLEAR .*no reply.*fault stays latched"):
+        rig.request(rig.d.clear())
+    assert rig.fault() == "mcu_fault"
+    rig.client.status = None
+    with pytest.raises(Refused, match="faulted"):
+        rig.request(rig.d.arm())

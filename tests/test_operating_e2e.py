@@ -468,29 +468,51 @@ def test_no_imu_and_full_disk_control_continues(tiny_tmpfs):
 
 # -- READY withheld while the MCU handshake fails -------------------------------------------
 
-def test_ready_waits_for_the_mcu_handshake():
-    d = RealDaemon(None, "--sim-still", "--no-telemetry", "--sim-inject", "schema-mismatch@0")
+def _status_when_served(d: RealDaemon) -> dict:
+    end = time.monotonic() + 20
+    while time.monotonic() < end:  # the socket serves, the fault is explained
+        try:
+            return d.status()
+        except Exception:
+            time.sleep(0.1)
+    raise AssertionError("the control socket never answered")
+
+
+def test_ready_waits_for_a_board_that_answers():
+    """No answer to HELLO: READY=1 is withheld (systemd's start timeout decides)."""
+    d = RealDaemon(None, "--sim-still", "--no-telemetry", "--sim-inject", "drop-rx=1.0@0")
     try:
         d.start()
-        st = None
-        end = time.monotonic() + 20
-        while time.monotonic() < end:  # the socket serves, the fault is explained
-            try:
-                st = d.status()
-                break
-            except Exception:
-                time.sleep(0.1)
-        assert st is not None and st["faults"]["active"]["kind"] == "handshake", st
+        st = _status_when_served(d)
+        assert st["faults"]["active"]["kind"] == "handshake", st
         _, note = d.wait_note("STATUS", timeout_s=5)
         assert "not ready: no MCU handshake" in note["STATUS"], note
         time.sleep(0.5)
-        assert not d.times("READY"), "READY=1 before the MCU handshake"
-        assert d.times("WATCHDOG")  # alive, though: systemd's start timeout decides
+        assert not d.times("READY"), "READY=1 before the board answered"
+        assert d.times("WATCHDOG")  # alive, though
         d.refused("faulted (handshake", "arm")
-        d.call("sim_inject", kind=f"schema-mismatch={codec.SCHEMA_CRC32:08x}")  # fixed
+        d.call("sim_inject", kind="drop-rx=0")  # the board hears us again
         d.ok("fault cleared", "clear")
         _, note = d.wait_note("READY", "1", timeout_s=5)  # the handshake is up
         assert note["STATUS"].startswith("mode off")
+        assert d.stop() == 0
+    finally:
+        d.cleanup()
+
+
+def test_a_board_with_the_wrong_schema_is_ready_with_the_fault_named():
+    """The board answered with another schema: READY=1 (a restart cannot cure it), the fault
+    latched and named in STATUS=, arming refused until the firmware matches and `clear`."""
+    d = RealDaemon(None, "--sim-still", "--no-telemetry", "--sim-inject", "schema-mismatch@0")
+    try:
+        d.start()
+        st = _status_when_served(d)
+        assert st["faults"]["active"]["kind"] == "handshake", st
+        _, note = d.wait_note("READY", "1", timeout_s=5)
+        assert "FAULT handshake" in note["STATUS"] and "schema CRC-32" in note["STATUS"], note
+        d.refused("faulted (handshake", "arm")
+        d.call("sim_inject", kind=f"schema-mismatch={codec.SCHEMA_CRC32:08x}")  # fixed
+        d.ok("fault cleared", "clear")
         st = d.until(lambda s: s["faults"]["active"] is None, what="fault cleared")
         assert st["versions"]["firmware"]
         assert d.stop() == 0

@@ -94,7 +94,7 @@ class TickRig:
         self.client = FakeClient(lambda: self.t_ns)
         self.imu = FakeImu() if imu else None
         ctrl = REPO / "config" / "controllers"
-        specs = {"wop": load_controller(ctrl / "wop.yaml"), "phi": load_controller(ctrl / "phi.yaml")}
+        specs = {m: load_controller(ctrl / f"{m}.yaml") for m in ("wop", "phi")}
         self.d = Daemon(self.cfg, self.client, specs, imu_reader=self.imu,
                         clock=lambda: self.t_ns)
         self.gait = gait if gait is not None else FourierGait()

@@ -143,6 +143,7 @@ class Stm32Model:
         self._causes: set[Fault] = set()
         self._jf = {j: _JointFaults() for j in _JOINTS}
         self.joint_states_enabled = True
+        self.hellos = 0  # HELLO requests received since power-on (reboots do not reset it)
         self.tx_corrupt_remaining = 0
         self.tx_drop_remaining = 0
         self.tx_drop_probability = 0.0
@@ -245,10 +246,11 @@ class Stm32Model:
         """Stop (or resume) sending JOINT_STATE frames; commands are still accepted."""
         self.joint_states_enabled = not stopped
 
-    def inject_encoder_freeze(self, now_ns: int, joint: str = "LR") -> None:
-        """The encoder reading stops changing (a stuck sensor): position holds, velocity 0."""
+    def inject_encoder_freeze(self, now_ns: int, joint: str = "LR", frozen: bool = True) -> None:
+        """The encoder reading stops changing (a stuck sensor): position holds, velocity 0.
+        ``frozen=False``: it follows the joint again (from where the joint is now)."""
         for j in self._joints(joint):
-            self._jf[j].frozen_at_ns = now_ns
+            self._jf[j].frozen_at_ns = now_ns if frozen else None
 
     def inject_encoder_jump(self, now_ns: int, delta_rad: float, joint: str = "R") -> None:
         """The encoder reading steps by delta_rad from now on (a slipped or glitched count)."""
@@ -475,6 +477,7 @@ class Stm32Model:
 
     def _on_request(self, now_ns: int, op: int, token: int, param: int, value: int) -> None:
         if op == Op.HELLO:
+            self.hellos += 1
             ok = (value >> 8, value & 0xFF) == tuple(self.proto_version)
             self._hello_ok = ok
             self._reply(op, token, Result.OK if ok else Result.VERSION_MISMATCH,

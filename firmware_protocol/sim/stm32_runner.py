@@ -74,6 +74,9 @@ INJECTIONS: dict[str, tuple[str, _Fn]] = {
                        lambda m, t, a: _none(lambda: m.inject_joint_states_stop(False))),
     "encoder-freeze": ("freeze the encoder reading (=L|R|LR, default LR)",
                        lambda m, t, a: _none(lambda: m.inject_encoder_freeze(t, a or "LR"))),
+    "encoder-unfreeze": ("the encoder follows the joint again (=L|R|LR, default LR)",
+                         lambda m, t, a: _none(lambda: m.inject_encoder_freeze(t, a or "LR",
+                                                                               False))),
     "encoder-jump": ("step the right encoder by =RAD (default 0.5)",
                      lambda m, t, a: _none(lambda: m.inject_encoder_jump(t, _num(a, 0.5), "R"))),
     "velocity-flip": ("report the velocity of joint =L|R|LR (default R) with the wrong sign",
@@ -180,6 +183,7 @@ class Stm32SimRunner:
                     "last_command_ns": m.last_command_ns,
                     "cmd_timeout_ms": m.config(Param.CMD_TIMEOUT_MS),
                     "reset_cause": m.reset_cause.name, "rx_errors": m.rx_errors,
+                    "hellos": m.hellos,
                     "mcu_time_us": m.mcu_time_us(now)}
         self._send(out)
         return snap

@@ -13,6 +13,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from movexd.units import shown
+
 __all__ = ["MODES", "OPS", "ArgSpec", "SchemaError", "validate_args", "validate_request",
            "LOA_MIN_PERCENT", "LOA_MAX_PERCENT", "MASS_MIN_KG", "MASS_MAX_KG",
            "TELEMETRY_MAX_SAMPLES"]
@@ -49,7 +51,8 @@ def _number(name: str, lo: float, hi: float, unit: str) -> Callable[[Any], float
             raise SchemaError("invalid_argument", f"{name} must be finite, got {v}")
         if not lo <= v <= hi:
             raise SchemaError("invalid_argument",
-                              f"{name} {v:g} {unit} is out of range: allowed {lo:g}..{hi:g} {unit}")
+                              f"{name} {shown(v, unit)} is out of range: allowed "
+                              f"{shown(lo)}..{shown(hi, unit)}")
         return v
     return check
 

@@ -40,7 +40,8 @@ from movexd.control.protocol import (
 from movexd.control.schema import SchemaError, validate_request
 from movexd.logging import get_logger
 
-__all__ = ["ControlServer", "Handler", "PeerCredentials", "resolve_group", "peer_groups"]
+__all__ = ["ControlServer", "Handler", "PeerCredentials", "resolve_group", "peer_groups",
+           "socket_in_use"]
 
 _UCRED = struct.Struct("3i")  # struct ucred {pid_t pid; uid_t uid; gid_t gid;}
 
@@ -111,6 +112,27 @@ def peer_groups(cred: PeerCredentials) -> set[int]:
     except (KeyError, OSError):
         pass
     return groups
+
+
+def socket_in_use(path: str | os.PathLike[str]) -> bool:
+    """True if a process is serving the Unix socket at ``path``; False if nothing is there or
+    it is the stale socket of a dead daemon. Raises FileExistsError for a non-socket file."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return False
+    if not stat.S_ISSOCK(st.st_mode):
+        raise FileExistsError(f"{os.fspath(path)} exists and is not a socket; refusing to "
+                              "replace it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.settimeout(0.5)
+        probe.connect(os.fspath(path))
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True
 
 
 class _Bucket:
@@ -233,22 +255,10 @@ class ControlServer:
         return sock
 
     def _remove_stale(self) -> None:
-        try:
-            st = os.lstat(self.path)
-        except FileNotFoundError:
-            return
-        if not stat.S_ISSOCK(st.st_mode):
-            raise FileExistsError(f"{self.path} exists and is not a socket; refusing to replace it")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.settimeout(0.5)
-            probe.connect(self.path)
-        except OSError:
+        if socket_in_use(self.path):
+            raise RuntimeError(f"another daemon is already serving {self.path}")
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(self.path)  # stale socket of a dead daemon
-            return
-        finally:
-            probe.close()
-        raise RuntimeError(f"another daemon is already serving {self.path}")
 
     # -- per connection ----------------------------------------------------------------
     def _allowed(self, cred: PeerCredentials) -> bool:
@@ -333,6 +343,13 @@ class ControlServer:
                 return
             parsed = self._parse(body)
             if isinstance(parsed, tuple) and _overflow_admits(parsed[1], parsed[2]):
+                if not is_stop(parsed[1], parsed[2]):
+                    # a status here shares the global rate: reconnecting per request must
+                    # not be a way round the limits
+                    delay = self._global.delay()
+                    if delay > 0:
+                        self.stats["throttled"] += 1
+                        await asyncio.sleep(delay)
                 self.stats["requests"] += 1
                 self.stats["overflow_served"] += 1
                 await self._send(writer, await self._respond(parsed))

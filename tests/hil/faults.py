@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -36,6 +37,8 @@ from .harness import (
     OVERRUNS,
     REPO,
     T_NS,
+    TAU_L,
+    TAU_R,
     Rig,
     _tool,
     available_links,
@@ -620,9 +623,224 @@ def _tick_stats(rows: list[list[Any]], rig: Rig) -> dict[str, Any]:
             rows[0][OVERRUNS]}
 
 
+# --------------------------------------------------------------------------- sensor plausibility
+
+
+def _freeze_window(rig: Rig) -> int:
+    """The freeze window, plus the ticks the rest of the body needs to move ``motion_rad``
+    while walking (the sim's gait: ~40 ticks at worst)."""
+    return _stale_ticks(rig, rig.cfg.get("plausibility", {}).get("freeze_ms", 150.0)) + 40
+
+
+def _rate_window(rig: Rig) -> int:
+    # two windows running in which the hip moves enough to tell the signs apart (it turns
+    # round twice a stride): four windows at worst
+    return 4 * _stale_ticks(rig, rig.cfg.get("plausibility", {}).get("rate_window_ms", 40.0))
+
+
+def _imu_repeat_window(rig: Rig) -> int:
+    return rig.cfg.get("plausibility", {}).get("imu_repeat_samples", 5) + 1
+
+
+def _one_stride(rig: Rig) -> int:
+    # a reversed IMU shows as a pelvis rate beyond the limit only in part of the stride (1 s)
+    return round(1000.0 / _period_ms(rig))
+
+
+# --------------------------------------------------------------------------- stop paths
+
+
+def stop_all_slots(link: str, tmp: Path) -> CaseResult:
+    """Every control slot held (as 8 `status --watch` windows would): disarm and status still
+    get through, anything else is busy; SIGUSR1 disarms too."""
+    from movexd.control.client import ControlClient
+
+    with _rig(link, tmp) as rig:
+        rig.assist("phi", LOA)
+        rig.status()  # the rig's own connection holds one slot
+        held = [ControlClient(str(rig.socket), timeout_s=5.0).connect() for _ in range(7)]
+        try:
+            for c in held:
+                c.call("status")
+            p = rig.ctl("loa", "20")
+            check(p.returncode == 4 and "busy" in p.stderr and "disarm" in p.stderr,
+                  f"loa with every slot held: {p.returncode} {p.stdout}{p.stderr}")
+            p = rig.ctl("status")
+            check(p.returncode == 0 and "phi" in p.stdout, f"status refused: {p.stderr}")
+            t0 = time.monotonic_ns()
+            p = rig.ctl("disarm")
+            cli_ms = (time.monotonic_ns() - t0) / 1e6  # a movexctl process start and its request
+            check(p.returncode == 0, f"disarm refused with every slot held: {p.stderr}")
+            ms = _time_to_zero(rig, t0)
+        finally:
+            for c in held:
+                c.close()
+        fade = rig.cfg["ramps"]["stop_fade_s"] * 1000
+        check(ms <= cli_ms + fade + 50, f"torque reached zero {ms:.0f} ms after `movexctl "
+                                        f"disarm` started ({cli_ms:.0f} ms to answer; fade "
+                                        f"{fade:g} ms)")
+        rig.assist("phi", LOA)
+        t1 = time.monotonic_ns()
+        assert rig.daemon is not None
+        rig.daemon.send_signal(signal.SIGUSR1)
+        ms1 = _time_to_zero(rig, t1)
+        check(rig.daemon.poll() is None, "SIGUSR1 stopped the daemon")
+        check(rig.status()["mode"] == "off", "SIGUSR1 did not disarm")
+        _mcu_idle(rig)
+        rig.assist("wop", LOA)  # and it assists again on request
+        return CaseResult("", link, True, "none", None, ms, side="daemon",
+                          note=f"disarm through the overflow slot: zero {ms:.0f} ms after "
+                               f"movexctl started ({cli_ms:.0f} ms to answer); "
+                               f"SIGUSR1: {ms1:.0f} ms; loa busy (exit 4)")
+
+
+def _time_to_zero(rig: Rig, t0_ns: int, timeout_s: float = 2.0) -> float:
+    """ms from t0 to the first record from which the torque stays exactly zero, mode off."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        rows = [r for r in rig.telemetry(t0_ns - 50_000_000) if r[T_NS] >= t0_ns]
+        for i, r in enumerate(rows):
+            if all(x[TAU_L] == 0.0 and x[TAU_R] == 0.0 and x[MODE] == "off" for x in rows[i:]) \
+                    and len(rows) - i >= 20:
+                return (r[T_NS] - t0_ns) / 1e6
+        time.sleep(0.05)
+    raise CaseFailed(f"torque not at zero, mode off, {timeout_s} s after the stop")
+
+
+def _mcu_idle(rig: Rig) -> None:
+    """The board was disarmed by the daemon (IDLE), not left to its command timeout."""
+    if rig.mcu is None:
+        return
+    end = time.monotonic() + 1.0
+    st = rig.mcu_status()
+    while st["state"] != "IDLE" and time.monotonic() < end:
+        time.sleep(0.02)
+        st = rig.mcu_status()
+    check(st["state"] == "IDLE" and st["applied_torque_nm"] == [0.0, 0.0]
+          and "CMD_TIMEOUT" not in st["latched_faults"],
+          f"the board was not disarmed cleanly: {st}")
+
+
+def signal_case(sig: int) -> Callable[[str, Path], CaseResult]:
+    """A catchable signal takes the SIGTERM path: fade, DISARM, telemetry end, socket gone."""
+    from movexd.signals import name as signame
+    from movexd.telemetry.reader import read_logs
+
+    def run(link: str, tmp: Path) -> CaseResult:
+        with _rig(link, tmp) as rig:
+            rig.assist("phi", LOA)
+            assert rig.daemon is not None
+            t0 = time.monotonic()
+            rig.daemon.send_signal(sig)
+            try:
+                rc = rig.daemon.wait(5.0)
+            except subprocess.TimeoutExpired:
+                raise CaseFailed(f"{signame(sig)}: still running 5 s later") from None
+            s_exit = time.monotonic() - t0
+            check(rc == 0, f"{signame(sig)}: exit {rc} (the SIGTERM path exits 0): "
+                           f"{rig.log_tail(400)}")
+            log = rig.log_path.read_text()
+            check(f"signal='{signame(sig)}'" in log, f"{signame(sig)} not named in the log")
+            m = re.search(r"fade_s=([\d.]+)", log)
+            check(m is not None and float(m.group(1)) <= 0.3 + 0.05,
+                  f"no fade within 0.3 s: {m.group(0) if m else 'no summary'}")
+            check(not rig.socket.exists(), "the control socket was left behind")
+            _mcu_idle(rig)
+            files = sorted((tmp / "telemetry").glob("*.msgpack"))
+            check(files, "no telemetry file")
+            tl = read_logs(files)
+            check(tl.clean_end, f"telemetry not closed cleanly: ends {len(tl.ends)}, "
+                                f"truncated {tl.truncated_bytes} B, errors {tl.errors[:2]}")
+            return CaseResult("", link, True, "none", None, s_exit * 1000, side="daemon",
+                              note=f"exit 0 after {s_exit * 1000:.0f} ms; fade "
+                                   f"{float(m.group(1)) * 1000:.0f} ms; board IDLE; telemetry "
+                                   "closed; socket removed")
+
+    return run
+
+
+# --------------------------------------------------------------------------- requests and files
+
+
+def calibrate_arm_race(link: str, tmp: Path) -> CaseResult:
+    """`movexctl calibrate &` then `movexctl mode wop` 0.2 s later: the zeros are not applied."""
+    with _rig(link, tmp, still=True) as rig:
+        before = rig.status()["calibration"]
+        cal = subprocess.Popen([*_tool("movexctl", "movexd.ctl"), "--socket", str(rig.socket),
+                                "calibrate"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+        time.sleep(0.2)
+        rig.ctl_ok("loa", "10")
+        rig.ctl_ok("mode", "wop")
+        out, err = cal.communicate(timeout=20)
+        check(cal.returncode == 3 and "not applied" in out + err,
+              f"calibrate while arming: exit {cal.returncode}: {out}{err}")
+        st = rig.status()
+        check(st["calibration"] == before, f"calibration changed: {st['calibration']}")
+        check(not (tmp / "calibration.json").exists(), "calibration file written")
+        check(st["faults"]["active"] is None and st["mode"] == "wop",
+              f"after the race: mode {st['mode']}, fault {st['faults']['active']}")
+        rig.ctl_ok("disarm")
+        time.sleep(0.4)
+        rig.ctl_ok("calibrate")  # disarmed and still: it applies
+        check((tmp / "calibration.json").exists(), "a proper calibration was not saved")
+        return CaseResult("", link, True, "none", side="n/a",
+                          note="refused: " + (out + err).strip().splitlines()[-1][:70])
+
+
+def one_instance(link: str, tmp: Path) -> CaseResult:
+    """A second movexd on the same devices exits 3 naming the first, having sent nothing."""
+    with _rig(link, tmp) as rig:
+        rig.assist("phi", LOA)
+        assert rig.daemon is not None
+        hellos = rig.mcu_status()["hellos"] if rig.mcu is not None else None
+        files = sorted((tmp / "telemetry").glob("*"))
+        t0 = time.monotonic()
+        p = subprocess.run([*_tool("movexd", "movexd.cli"), *rig.daemon_args()],
+                           capture_output=True, text=True, timeout=30)
+        secs = time.monotonic() - t0
+        check(p.returncode == 3, f"second daemon exit {p.returncode}: {p.stderr[-300:]}")
+        check(f"pid {rig.daemon.pid}" in p.stderr, f"the first one's pid not named: {p.stderr}")
+        check("Traceback" not in p.stderr, "traceback")
+        if rig.mcu is not None:
+            st = rig.mcu_status()
+            check(st["hellos"] == hellos, f"the second daemon said HELLO ({hellos} -> "
+                                          f"{st['hellos']})")
+            check(st["state"] == "ARMED", f"the board left ARMED: {st}")
+        check(sorted((tmp / "telemetry").glob("*")) == files, "a telemetry file was started")
+        st = rig.status()
+        check(st["faults"]["active"] is None, f"the first daemon faulted: {st['faults']}")
+        rows = rig.telemetry(time.monotonic_ns() - 300_000_000)
+        check(peak_torque(rows) > 0.5, "the first daemon stopped assisting")
+        return CaseResult("", link, True, "none", side="n/a",
+                          note=f"exit 3 in {secs:.1f} s: " + p.stderr.strip()[:60])
+
+
 # --------------------------------------------------------------------------- the matrix
 
 SEPARATE_PROCESS = {"uart", "slcan", "vcan0"}  # the firmware outlives the daemon
+# Signals are handled above the link: one link whose board outlives the daemon shows the DISARM.
+SIGNAL_LINKS = {"uart"}
+_NOT_APPLICABLE = {
+    "daemon-sigkill": "the simulators run inside the daemon's process (movexd --sim): they "
+                      "die and stop with it",
+    "daemon-sigstop": "the simulators run inside the daemon's process (movexd --sim): they "
+                      "die and stop with it",
+}
+
+
+def _catchable_stops() -> list[int]:
+    from movexd.signals import stop_signals
+
+    rt = [sg for sg in stop_signals() if sg >= int(signal.SIGRTMIN)]
+    named = [sg for sg in stop_signals() if sg < int(signal.SIGRTMIN)]
+    return named + rt[:1] + rt[-1:]  # the real-time range by its two ends
+
+
+def _sig_name(sg: int) -> str:
+    from movexd.signals import name
+
+    return name(sg).lower().replace("+", "")
 
 KINDS: dict[str, tuple[Callable[[str, Path], CaseResult], set[str] | None, str]] = {
     # stale windows count from the injection in the simulator's process: replies already in
@@ -657,6 +875,31 @@ KINDS: dict[str, tuple[Callable[[str, Path], CaseResult], set[str] | None, str]]
     "disk-full": (disk_full, None, "telemetry disk full"),
     "hostile-files": (hostile_files, None, "corrupted or hostile config/controller files"),
     "socket-abuse": (socket_abuse, None, "control-socket abuse and flood"),
+    # sensors that talk but no longer measure (movexd/plausibility.py)
+    "frozen-encoder-l": (daemon_side(_mcu("encoder-freeze=L"), "frozen_encoder", _freeze_window,
+                                     undo=_undo_mcu("encoder-unfreeze=L"), detail="theta_l",
+                                     slack_ticks=3), None, "left hip encoder frozen (walking)"),
+    "frozen-encoder-r": (daemon_side(_mcu("encoder-freeze=R"), "frozen_encoder", _freeze_window,
+                                     undo=_undo_mcu("encoder-unfreeze=R"), detail="theta_r",
+                                     slack_ticks=3), None, "right hip encoder frozen (walking)"),
+    "velocity-mismatch": (daemon_side(_mcu("velocity-flip=L"), "rate_mismatch", _rate_window,
+                                      undo=_undo_mcu("velocity-ok"), detail="theta_l",
+                                      slack_ticks=3), None,
+                          "board velocity of the wrong sign (left hip)"),
+    "frozen-imu": (daemon_side(_imu("freeze"), "frozen_imu", _imu_repeat_window,
+                               undo=_undo_imu("unfreeze"), slack_ticks=3), None,
+                   "IMU samples repeat bit-for-bit (PHI)"),
+    "hip-imu-disagree": (daemon_side(_imu("flip"), "hip_imu_disagree", _one_stride,
+                                     undo=_undo_imu("unflip"), slack_ticks=3), None,
+                         "thigh IMU strapped on reversed: it and the right hip disagree"),
+    # operators and processes
+    "stop-all-slots": (stop_all_slots, None,
+                       "disarm and status with every control slot held; SIGUSR1 disarms"),
+    "calibrate-arm-race": (calibrate_arm_race, None, "calibrate, then arm 0.2 s later"),
+    "one-instance": (one_instance, None, "a second movexd on the same devices"),
+    **{f"signal-{_sig_name(sg)}": (signal_case(sg), SIGNAL_LINKS,
+                                   f"{_sig_name(sg)}: the SIGTERM path")
+       for sg in _catchable_stops()},
 }
 
 
@@ -673,8 +916,8 @@ def cases(links: list[str] | None = None, kinds: list[str] | None = None
 
 
 def not_applicable(links: list[str]) -> list[tuple[str, str, str]]:
-    return [(k, link, "the simulators run inside the daemon's process (movexd --sim): "
-                      "they die and stop with it")
+    return [(k, link, _NOT_APPLICABLE.get(k, "signals are handled above the link: the uart "
+                                             "case shows the board disarmed"))
             for k, (_, only, _) in KINDS.items() for link in links
             if only is not None and link not in only]
 

@@ -201,7 +201,8 @@ class Rig:
 
     def __init__(self, link: str, tmp: Path, *, config: dict[str, Any] | None = None,
                  watchdog_s: float | None = None, telemetry: bool = True,
-                 extra_args: tuple[str, ...] = (), mcu_args: tuple[str, ...] = ()) -> None:
+                 extra_args: tuple[str, ...] = (), mcu_args: tuple[str, ...] = (),
+                 still: bool = False) -> None:
         reason = link_skip_reason(link)
         if reason is not None:
             raise RuntimeError(f"link {link} unavailable: {reason}")
@@ -212,6 +213,7 @@ class Rig:
         self.telemetry_on = telemetry
         self.extra_args = extra_args
         self.mcu_args = mcu_args
+        self.still = still  # the wearer stands still (for calibration)
         self.mcu: SimProcess | None = None
         self.imu: SimProcess | None = None
         self.daemon: subprocess.Popen[str] | None = None
@@ -245,13 +247,14 @@ class Rig:
         timeout_ms = str(cfg["link"].get("command_timeout_ms", 50))
         if self.link != "virtual":
             sim = ["stm32", "--gait-t0-ns", str(t0), "--cmd-timeout-ms", timeout_ms,
-                   *self.mcu_args]
+                   *(["--still"] if self.still else []), *self.mcu_args]
             sim += {"uart": ["--uart", "pty"], "slcan": ["--slcan", "pty"],
                     "vcan0": ["--can", "socketcan:vcan0"]}[self.link]
             self.mcu = SimProcess(sim, self.tmp / "stm32.log")
             if cfg["imu"].get("enabled", True):
                 self.imu = SimProcess(["imu", "--baud", str(cfg["imu"]["baud"]), "--epoch-ns",
-                                       str(t0)], self.tmp / "imu.log")
+                                       str(t0), *(["--still"] if self.still else [])],
+                                      self.tmp / "imu.log")
                 cfg["imu"]["port"] = self.imu.path
             keep = {"command_timeout_ms": cfg["link"].get("command_timeout_ms", 50)}
             if self.link == "uart":
@@ -279,8 +282,7 @@ class Rig:
         env = dict(os.environ, NOTIFY_SOCKET=str(self.systemd.path),
                    WATCHDOG_USEC=str(int(self.watchdog_s * 1e6)), PYTHONUNBUFFERED="1")
         env.pop("WATCHDOG_PID", None)
-        cmd = [*_tool("movexd", "movexd.cli"), "--config", str(self.config_path),
-               *(["--sim"] if self.link == "virtual" else []),
+        cmd = [*_tool("movexd", "movexd.cli"), *self.daemon_args(),
                *([] if self.telemetry_on else ["--no-telemetry"]), *self.extra_args]
         with self.log_path.open("a") as log:
             self.daemon = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -291,6 +293,11 @@ class Rig:
             raise RuntimeError(f"movexd on {self.link} sent no READY=1 within {timeout_s} s: "
                                + self.log_tail())
         return self
+
+    def daemon_args(self) -> list[str]:
+        """The daemon's command-line arguments on this rig (config, --sim on virtual)."""
+        sim = ["--sim", *(["--sim-still"] if self.still else [])] if self.link == "virtual" else []
+        return ["--config", str(self.config_path), *sim]
 
     def log_tail(self, n: int = 1500) -> str:
         try:
