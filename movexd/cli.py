@@ -71,10 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                                                  "valid, 1 with every problem listed if not.")
         cp.add_argument("path", type=Path)
         a = cp.parse_args(argv[1:])
-        rc = check_config_main(a.path)
-        if rc == 0:
-            rc = _check_controllers(a.path)
-        return rc
+        return check_config_main(a.path, more=lambda cfg: _controller_problems(a.path, cfg))
     args = build_parser().parse_args(argv)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         print(f"movexd: --duration must be a positive number of seconds, got {args.duration}",
@@ -106,24 +103,21 @@ def _override(cfg: Config, args: argparse.Namespace) -> Config:
     return dataclasses.replace(cfg, control=control, telemetry=telemetry)
 
 
-def _check_controllers(path: Path) -> int:
+def _controller_problems(path: Path, cfg: Config) -> list[str]:
+    """The controller files the configuration names, loaded as the daemon loads them."""
     from .controller import ControllerFileError, load_controller
 
-    cfg = load_config(path)
-    rc = 0
+    problems = []
     for name in ("wop", "phi"):
         try:
             spec = load_controller(getattr(cfg.controllers, name))
-            if spec.mode != name:
-                print(f"{path}: controllers.{name}: file {spec.path} is a {spec.mode} "
-                      f"controller; allowed: a {name} controller file", file=sys.stderr)
-                rc = 1
         except ControllerFileError as e:
-            print(f"{path}: controllers.{name}: {e}", file=sys.stderr)
-            rc = 1
-    if rc == 0:
-        print(f"{path}: controllers ok")
-    return rc
+            problems.append(f"{path}: controllers.{name}: {e}")
+            continue
+        if spec.mode != name:
+            problems.append(f"{path}: controllers.{name}: file {spec.path} is a {spec.mode} "
+                            f"controller; allowed: a {name} controller file")
+    return problems
 
 
 def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> None:

@@ -19,9 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from .imu.attitude import CalibrationError, MountingCalibration
+from .safeio import CONFIG_YAML, FileRefused, brief, clip, load_yaml
 
 # The Movex actuator's continuous torque rating (N·m). A hard ceiling: configuration may only go
 # lower. The STM32 enforces its own compiled ceiling too; this is the Pi's copy.
@@ -45,7 +44,8 @@ class ConfigIssue:
     allowed: str
 
     def __str__(self) -> str:
-        return f"{self.key}: got {self.value!r}; allowed: {self.allowed}"
+        # key and value may come from a hostile file: both are shown bounded
+        return f"{clip(self.key, 80)}: got {brief(self.value)}; allowed: {self.allowed}"
 
 
 class ConfigError(Exception):
@@ -204,6 +204,13 @@ class Config:
 # --- validation ----------------------------------------------------------------------------
 
 _MISSING = object()
+# Longest string or path a setting may hold (PATH_MAX); a NUL would make the OS call refuse it.
+MAX_TEXT = 4095
+
+
+def _plain_text(raw: Any) -> bool:
+    return (isinstance(raw, str) and bool(raw.strip()) and len(raw) <= MAX_TEXT
+            and "\0" not in raw)
 
 
 class _Reader:
@@ -281,8 +288,9 @@ class _Reader:
                 self.bad(f"{prefix}{name}", raw, "one of " + ", ".join(choices))
                 return default
             return str(raw)
-        if not isinstance(raw, str) or not raw.strip():
-            self.bad(f"{prefix}{name}", raw, "a non-empty string")
+        if not _plain_text(raw):
+            self.bad(f"{prefix}{name}", raw, f"a non-empty string of at most {MAX_TEXT} "
+                     "characters, without NUL")
             return default
         return raw
 
@@ -301,11 +309,16 @@ class _Reader:
         raw = data.get(name, _MISSING)
         if raw is _MISSING:
             p = default
-        elif not isinstance(raw, str) or not raw.strip():
-            self.bad(f"{prefix}{name}", raw, "a file path (string)")
+        elif not _plain_text(raw):
+            self.bad(f"{prefix}{name}", raw, f"a file path (a string of at most {MAX_TEXT} "
+                     "characters, without NUL)")
             p = default
         else:
-            p = Path(raw).expanduser()
+            try:
+                p = Path(raw).expanduser()
+            except RuntimeError:  # ~user that does not exist, or no home directory
+                self.bad(f"{prefix}{name}", raw, "a file path whose ~ names a known home")
+                p = default
         if not p.is_absolute() and base_dir is not None:
             p = Path(os.path.normpath(base_dir / p))
         return p
@@ -457,7 +470,12 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     if check_files:
         for name in ("wop", "phi"):
             p = getattr(controllers, name)
-            if not p.is_file():
+            try:
+                exists = p.is_file()
+            except OSError as e:  # e.g. a name component longer than the file system allows
+                r.bad(f"controllers.{name}", str(p), f"an existing controller file ({e.strerror})")
+                continue
+            if not exists:
                 r.bad(f"controllers.{name}", str(p), "an existing controller file")
 
     d = r.section(data, "control", "", ("socket", "group"))
@@ -490,35 +508,37 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
 
 
 def load_config(path: str | Path, *, check_files: bool = True) -> Config:
-    """Read and validate a YAML configuration file. Raises ConfigError (with all problems)."""
+    """Read and validate a YAML configuration file. Raises ConfigError (with all problems).
+
+    The file is bounded before it is parsed (size, nesting, alias expansion: safeio.CONFIG_YAML).
+    """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(str(p), [ConfigIssue("<file>", str(p),
-                                               f"a readable file ({e.strerror})")]) from e
-    except UnicodeDecodeError as e:
-        raise ConfigError(str(p), [ConfigIssue("<file>", f"byte {e.start}",
-                                               "UTF-8 text (this is not)")]) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
-        raise ConfigError(str(p), [ConfigIssue("<yaml>", where,
-                                               f"valid YAML ({getattr(e, 'problem', e)})")]) from e
+        data = load_yaml(p, CONFIG_YAML)
+    except FileRefused as e:
+        raise ConfigError(str(p), [ConfigIssue(f"<{e.rule}>", e.got, e.allowed)]) from None
     return parse_config(data, p.resolve().parent, source=str(p), check_files=check_files)
 
 
 def check_config_main(path: str | Path, *, out: Callable[[str], None] | None = None,
-                      err: Callable[[str], None] | None = None) -> int:
-    """``movexd check-config PATH``: print every problem; 0 if valid, 1 if not."""
+                      err: Callable[[str], None] | None = None,
+                      more: Callable[[Config], list[str]] | None = None) -> int:
+    """``movexd check-config PATH``: print every problem; 0 if valid, 1 if not.
+
+    The file is loaded once; ``more`` checks what the configuration refers to (the controller
+    files) and returns its problems. OK is printed only when there are none.
+    """
     out = out or (lambda s: print(s, file=sys.stdout))
     err = err or (lambda s: print(s, file=sys.stderr))
     try:
         cfg = load_config(path, check_files=True)
     except ConfigError as e:
         err(str(e))
+        return 1
+    problems = more(cfg) if more is not None else []
+    for problem in problems:
+        err(problem)
+    if problems:
         return 1
     lim = cfg.limits
     out(f"{path}: OK (link {cfg.link.kind}, loop {cfg.loop.rate_hz} Hz, torque limit "
