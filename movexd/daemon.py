@@ -20,15 +20,11 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import json
 import math
-import os
 import time
 from array import array
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from firmware_protocol import codec
@@ -36,6 +32,7 @@ from firmware_protocol.client import HandshakeError, RequestError, Stm32Client
 from firmware_protocol.codec import Op, Param, Result, State
 
 from . import __version__
+from .calibration import Calibration, load_calibration, save_calibration  # noqa: F401 (runtime)
 from .config import Config
 from .controller import ControllerSpec
 from .estimation import LowPassDifferentiator
@@ -69,39 +66,6 @@ _RECENT = 2000  # telemetry samples kept for `movexctl monitor`
 _LINK_ERRORS = 8
 _LINK_WINDOW_NS = 100_000_000
 _LINK_EVERY = 10
-
-
-@dataclass
-class Calibration:
-    """Standing calibration: encoder zeros (rad) and the refined IMU mounting."""
-
-    theta_zero_l: float = 0.0
-    theta_zero_r: float = 0.0
-    mounting: MountingCalibration = field(default_factory=MountingCalibration)
-    source: str = "configured mounting, no standing calibration"
-
-    def to_json(self) -> dict[str, Any]:
-        return {"theta_zero_l_rad": self.theta_zero_l, "theta_zero_r_rad": self.theta_zero_r,
-                "r_thigh_from_sensor": [list(r) for r in self.mounting.r_thigh_from_sensor],
-                "source": self.source}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> Calibration:
-        m = tuple(tuple(float(v) for v in row) for row in d["r_thigh_from_sensor"])
-        zl, zr = float(d["theta_zero_l_rad"]), float(d["theta_zero_r_rad"])
-        if not (math.isfinite(zl) and math.isfinite(zr) and abs(zl) < 0.5 and abs(zr) < 0.5):
-            raise CalibrationError(f"encoder zeros ({zl}, {zr}) rad not finite or beyond ±0.5")
-        return cls(zl, zr, MountingCalibration(m), str(d.get("source", "file")))  # type: ignore[arg-type]
-
-
-def load_calibration(path: Path, configured: MountingCalibration) -> tuple[Calibration, str]:
-    """The stored calibration, or the configured mounting with a note why."""
-    if not path.is_file():
-        return Calibration(mounting=configured), f"no calibration file at {path}"
-    try:
-        return Calibration.from_json(json.loads(path.read_text())), f"loaded {path}"
-    except (OSError, ValueError, KeyError, TypeError, CalibrationError) as e:
-        return Calibration(mounting=configured), f"ignored calibration file {path}: {e}"
 
 
 class BenchRecorder:
@@ -542,15 +506,7 @@ class Daemon:
             except CalibrationError as e:
                 raise Refused(str(e)) from None
         cal = Calibration(zl, zr, mounting, f"standing calibration {time.strftime('%F %T')}")
-        path = self.cfg.calibration.file
-        saved = str(path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cal.to_json(), indent=1))
-            os.replace(tmp, path)
-        except OSError as e:
-            saved = f"not saved ({e}); applies until restart"
+        saved = save_calibration(self.cfg.calibration.file, cal)
 
         def apply() -> None:
             self.cal = cal

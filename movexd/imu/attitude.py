@@ -38,6 +38,11 @@ class CalibrationError(ValueError):
     """A mounting orientation or a standing calibration cannot be used."""
 
 
+# A standing calibration may turn the configured mounting by at most this much: more means a
+# wrong mounting setting, not a strap. A stored calibration is held to the same limit.
+MAX_MOUNTING_CORRECTION_RAD = math.radians(30.0)
+
+
 # --- small rotation helpers (plain floats: cheaper than numpy for 3x3) ---------------------
 
 
@@ -180,7 +185,7 @@ class MountingCalibration:
     def refined_by_standing(
         self,
         samples: Iterable[ImuSample],
-        max_correction_rad: float = math.radians(30.0),
+        max_correction_rad: float = MAX_MOUNTING_CORRECTION_RAD,
         max_spread_rad: float = math.radians(2.0),
         max_rate_rad_s: float = 0.2,
     ) -> MountingCalibration:
