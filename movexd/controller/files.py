@@ -8,6 +8,10 @@ Layout (see docs/controller.md):
     conventions: {flexion_positive: true, theta: pelvis_to_thigh, phi: right_thigh_to_vertical}
     terms: {<basis name>: <coefficient>, ...}   # left-hip formula, right hip by mirror
     provenance: {...}                            # free-form record of how it was made
+
+A file is bounded before it is parsed (movexd.safeio.CONTROLLER_YAML: size, nesting, aliases)
+and refused when its command over the normative states exceeds the bound of
+movexd.controller.envelope; messages show values from the file bounded (safeio.brief).
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ import yaml
 
 from movexd.controller import basis
 from movexd.controller.compile import Evaluator, build_evaluator
+from movexd.controller.envelope import command_excess
+from movexd.safeio import CONTROLLER_YAML, FileRefused, brief, clip, load_yaml, write_atomic
 
 FORMAT = "movexd-controller/1"
 UNITS = {"torque": "N*m/kg", "angle": "rad", "rate": "rad/s"}
@@ -81,15 +87,17 @@ def validate(doc: Any, path: str = "<controller>") -> ControllerSpec:
     for key in REQUIRED:
         if key not in doc:
             raise ControllerFileError(path, key, f"missing; required keys: {', '.join(REQUIRED)}")
-    extra = sorted(set(doc) - set(REQUIRED))
+    extra = sorted(set(doc) - set(REQUIRED), key=str)
     if extra:
-        raise ControllerFileError(path, str(extra[0]),
+        raise ControllerFileError(path, clip(str(extra[0]), 80),
                                   f"unknown key; allowed: {', '.join(REQUIRED)}")
     if doc["format"] != FORMAT:
-        raise ControllerFileError(path, "format", f"got {doc['format']!r}; allowed: {FORMAT!r}")
+        raise ControllerFileError(path, "format",
+                                  f"got {brief(doc['format'])}; allowed: {FORMAT!r}")
     mode = doc["mode"]
     if mode not in basis.MODES:
-        raise ControllerFileError(path, "mode", f"got {mode!r}; allowed: {', '.join(basis.MODES)}")
+        raise ControllerFileError(path, "mode",
+                                  f"got {brief(mode)}; allowed: {', '.join(basis.MODES)}")
     _check_fixed(path, "units", doc["units"], UNITS)
     _check_fixed(path, "conventions", doc["conventions"], CONVENTIONS)
     terms = doc["terms"]
@@ -98,7 +106,7 @@ def validate(doc: Any, path: str = "<controller>") -> ControllerSpec:
     allowed = [t.name for t in basis.mode_terms(mode)]
     coefficients = {name: 0.0 for name in allowed}
     for name, value in terms.items():
-        key = f"terms.{name}"
+        key = f"terms.{clip(str(name), 80)}"
         if name not in basis.BY_NAME:
             raise ControllerFileError(path, key,
                                       f"unknown basis term; allowed: {', '.join(allowed)}")
@@ -108,7 +116,7 @@ def validate(doc: Any, path: str = "<controller>") -> ControllerSpec:
                 path, key, f"uses {'/'.join(sorted(term.inputs & {'phi', 'dphi'}))} (thigh IMU), "
                 f"not allowed in a {mode} controller; allowed: {', '.join(allowed)}")
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ControllerFileError(path, key, f"got {value!r}; expected a finite number")
+            raise ControllerFileError(path, key, f"got {brief(value)}; expected a finite number")
         value = float(value)
         if not math.isfinite(value):
             raise ControllerFileError(path, key, f"got {value!r}; expected a finite number")
@@ -117,8 +125,11 @@ def validate(doc: Any, path: str = "<controller>") -> ControllerSpec:
                                       "(a positive value injects energy)")
         coefficients[name] = value
     provenance = doc["provenance"]
-    if not isinstance(provenance, Mapping):
-        raise ControllerFileError(path, "provenance", "expected a mapping")
+    if not isinstance(provenance, Mapping) or not all(isinstance(k, str) for k in provenance):
+        raise ControllerFileError(path, "provenance", "expected a mapping with string keys")
+    excess = command_excess(coefficients)
+    if excess is not None:
+        raise ControllerFileError(path, f"terms.{excess.term}", excess.describe())
     return ControllerSpec(mode=mode, coefficients=coefficients, provenance=dict(provenance),
                           path=path)
 
@@ -130,10 +141,11 @@ def _check_fixed(path: str, key: str, value: Any, expected: Mapping[str, Any]) -
         if k not in value:
             raise ControllerFileError(path, f"{key}.{k}", f"missing; required: {want!r}")
         if value[k] != want or type(value[k]) is not type(want):
-            raise ControllerFileError(path, f"{key}.{k}", f"got {value[k]!r}; allowed: {want!r}")
-    extra = sorted(set(value) - set(expected))
+            raise ControllerFileError(path, f"{key}.{k}",
+                                      f"got {brief(value[k])}; allowed: {want!r}")
+    extra = sorted(set(value) - set(expected), key=str)
     if extra:
-        raise ControllerFileError(path, f"{key}.{extra[0]}",
+        raise ControllerFileError(path, f"{key}.{clip(str(extra[0]), 80)}",
                                   f"unknown key; allowed: {', '.join(expected)}")
 
 
@@ -141,15 +153,9 @@ def load_controller(path: str | Path) -> ControllerSpec:
     """Read and validate a controller file."""
     p = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as e:
-        raise ControllerFileError(p, "<file>", f"cannot read: {e.strerror or e}") from None
-    except UnicodeDecodeError as e:
-        raise ControllerFileError(p, "<file>", f"not UTF-8 text (byte {e.start})") from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ControllerFileError(p, "<yaml>", f"not valid YAML: {e}") from None
+        doc = load_yaml(p, CONTROLLER_YAML)
+    except FileRefused as e:
+        raise ControllerFileError(p, f"<{e.rule}>", f"{e.got}; allowed: {e.allowed}") from None
     return validate(doc, p)
 
 
@@ -164,10 +170,21 @@ def to_document(spec: ControllerSpec) -> dict[str, Any]:
     }
 
 
+class _NoAliasDumper(yaml.SafeDumper):
+    """Writes a value shared by two keys twice, never as an anchor and alias."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
 def save_controller(spec: ControllerSpec, path: str | Path, header: str = "") -> None:
-    """Write a controller file (validated on the way out: it must load back identically)."""
+    """Write a controller file (validated on the way out: it must load back identically).
+
+    The file is replaced at once (safeio.write_atomic): never half-written, a symbolic link at
+    ``path`` is refused, not followed.
+    """
     doc = to_document(spec)
     validate(doc, str(path))
-    text = yaml.safe_dump(doc, sort_keys=False, allow_unicode=True, width=100)
+    text = yaml.dump(doc, Dumper=_NoAliasDumper, sort_keys=False, allow_unicode=True, width=100)
     comment = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines())
-    Path(path).write_text(comment + text, encoding="utf-8")
+    write_atomic(path, (comment + text).encode("utf-8"), mode=0o644)

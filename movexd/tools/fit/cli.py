@@ -4,6 +4,7 @@
     movex-fit cv       --data SRC... --mode wop|phi|both [--holdout subject|group] [--json FILE]
     movex-fit evaluate --controller FILE --data SRC... [--json FILE]
     movex-fit plot     --data SRC... --controller FILE... --out PNG
+    movex-fit envelope --data camargo2021:DIR bovi2011:DIR --out FILE
 
 SRC is bovi2011:DIR, locohub:FILE.parquet or csv:FILE (see docs/controller.md).
 """
@@ -83,6 +84,13 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--controller", nargs="+", required=True, help="controller file(s)")
     pl.add_argument("--out", required=True, help="PNG file")
     pl.add_argument("--side", choices=("right", "left"), default="right")
+
+    en = sub.add_parser("envelope", help="derive the normative state envelope that controller "
+                        "files are judged against (docs/controller.md, the command bound)")
+    en.add_argument("--data", nargs="+", required=True, metavar="SRC",
+                    help="camargo2021:DIR and/or bovi2011:DIR")
+    en.add_argument("--out", required=True, help="JSON file to write "
+                    "(the shipped one: movexd/controller/envelope.json)")
     return p
 
 
@@ -328,7 +336,14 @@ def cmd_plot(args) -> int:
     return 0
 
 
-COMMANDS = {"fit": cmd_fit, "cv": cmd_cv, "evaluate": cmd_evaluate, "plot": cmd_plot}
+def cmd_envelope(args) -> int:
+    from movexd.tools.fit.envelope import cmd_envelope as run
+
+    return run(args)
+
+
+COMMANDS = {"fit": cmd_fit, "cv": cmd_cv, "evaluate": cmd_evaluate, "plot": cmd_plot,
+            "envelope": cmd_envelope}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
