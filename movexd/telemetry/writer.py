@@ -261,8 +261,9 @@ class TelemetryWriter:
             path = os.path.join(self.directory,
                                 f"{self.prefix}-{name}-{self.files_opened:04d}.msgpack")
             try:
-                self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC,
-                                   0o640)
+                # a new file only: never one planted there, never through a symbolic link
+                self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+                                   | os.O_CLOEXEC, 0o640)
             except OSError as exc:
                 self._fail(exc)
                 return False
