@@ -48,6 +48,9 @@ class ConfigIssue:
         return f"{clip(self.key, 80)}: got {brief(self.value)}; allowed: {self.allowed}"
 
 
+MAX_LISTED = 40  # problems listed in one ConfigError message
+
+
 class ConfigError(Exception):
     """All problems found in one configuration, each naming key, value and what is allowed."""
 
@@ -55,7 +58,9 @@ class ConfigError(Exception):
         self.source = source
         self.errors = list(errors)
         lines = [f"{source}: {len(self.errors)} configuration error(s):"]
-        lines += [f"  - {e}" for e in self.errors]
+        lines += [f"  - {e}" for e in self.errors[:MAX_LISTED]]
+        if len(self.errors) > MAX_LISTED:  # a message stays readable whatever the file holds
+            lines.append(f"  - ... and {len(self.errors) - MAX_LISTED} more")
         super().__init__("\n".join(lines))
 
 

@@ -10,6 +10,9 @@ Targets, each reusing its module's seeded fuzzer and oracle:
                   campaigns) + field decoders, and here: ImuSample validity on hostile values
   control         movexd.control.fuzz: protocol.decode + schema.validate_request
   control_server  movexd.control.fuzz: ControlServer over a Unix socket (N/10 frames)
+  files           movexd.files_fuzz: config, controller and calibration loaders on YAML/JSON
+                  bombs, deep nesting, oversize and special files, and mutated shipped files
+                  (N/50 files: each is written and parsed); time per input and peak RSS
 
 One line per target: inputs, accepted, rejected by reason, crashes (must be 0), corrupted-
 accepted (must be 0), time. For MIP the device's 16-bit Fletcher checksum lets a framing or
@@ -31,7 +34,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-TARGETS = ("uart", "can", "can_client", "mip", "control", "control_server")
+TARGETS = ("uart", "can", "can_client", "mip", "control", "control_server", "files")
 
 
 @dataclass
@@ -266,19 +269,38 @@ def _control(which: str) -> Callable[[int, int], TargetResult]:
     return run
 
 
+def fuzz_files(n: int, seed: int) -> TargetResult:
+    from movexd import files_fuzz
+
+    t0 = time.perf_counter()
+    try:
+        r = files_fuzz.run(n, seed)
+    except Exception as e:  # noqa: BLE001
+        return _crashed("files", e, t0)
+    return TargetResult("files", r.inputs, r.accepted, dict(r.rejected), r.crashes,
+                        r.corrupted_accepted, r.seconds, "(hostile accepted counts as "
+                        "corrupted) " + r.figures(), ok=r.ok, examples=r.examples)
+
+
 RUNNERS: dict[str, Callable[[int, int], TargetResult]] = {
     "uart": fuzz_uart, "can": fuzz_can, "can_client": fuzz_can_client, "mip": fuzz_mip,
     "control": _control("control"), "control_server": _control("control_server"),
+    "files": fuzz_files,
 }
 
 
+def _target_count(target: str, n: int, server_n: int | None, files_n: int | None) -> int:
+    if target == "control_server":
+        return server_n or max(1, n // 10)
+    if target == "files":
+        return files_n or max(1, n // 50)
+    return n
+
+
 def run(targets: tuple[str, ...] = TARGETS, n: int = 100_000, seed: int = 1,
-        server_n: int | None = None) -> list[TargetResult]:
-    out = []
-    for i, t in enumerate(targets):
-        count = (server_n or max(1, n // 10)) if t == "control_server" else n
-        out.append(RUNNERS[t](count, seed + 100 * i))
-    return out
+        server_n: int | None = None, files_n: int | None = None) -> list[TargetResult]:
+    return [RUNNERS[t](_target_count(t, n, server_n, files_n), seed + 100 * i)
+            for i, t in enumerate(targets)]
 
 
 def _count(text: str) -> int:
@@ -310,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"comma-separated subset of {','.join(TARGETS)}")
     ap.add_argument("--server-n", type=_count, default=None,
                     help="frames for control_server (default n/10: each is a socket round trip)")
+    ap.add_argument("--files-n", type=_count, default=None,
+                    help="inputs for files (default n/50: each is a file written and parsed)")
     a = ap.parse_args(argv)
     from movexd.logging import configure
 
@@ -317,8 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     failed = 0
     for i, t in enumerate(a.only):
-        count = (a.server_n or max(1, a.n // 10)) if t == "control_server" else a.n
-        r = RUNNERS[t](count, a.seed + 100 * i)
+        r = RUNNERS[t](_target_count(t, a.n, a.server_n, a.files_n), a.seed + 100 * i)
         print(r.line(), flush=True)
         for ex in r.examples:
             print(f"    e.g. {ex}")

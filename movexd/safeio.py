@@ -62,10 +62,11 @@ class JsonLimits:
 
 # The limits (documented in docs/operating.md, "Files the daemon reads"). The shipped files:
 # movexd.yaml 5 KB, 125 nodes, depth 4; controllers up to 45 KB, 3 300 nodes, depth 7;
-# calibration.json 300 bytes, depth 3. A limit is 20-80x what a real file needs and keeps the
-# pure-Python parse of the worst file allowed under 0.5 s here (~6 s on a Pi 3B+).
+# calibration.json 300 bytes, depth 3. Each limit is 15-80x what a real file needs. The parse
+# (pure Python: ~20 µs a node, ~0.25 µs a byte here) of the worst file allowed takes 0.2 s
+# (config) and 1 s (controller) here, 11-13x that on a Pi 3B+.
 CONFIG_YAML = YamlLimits(max_bytes=256 * KIB, max_depth=32, max_nodes=10_000)
-CONTROLLER_YAML = YamlLimits(max_bytes=1 * MIB, max_depth=32, max_nodes=100_000)
+CONTROLLER_YAML = YamlLimits(max_bytes=1 * MIB, max_depth=32, max_nodes=50_000)
 CALIBRATION_JSON = JsonLimits(max_bytes=64 * KIB, max_depth=8)
 
 
@@ -253,8 +254,9 @@ class _BoundedLoader(yaml.SafeLoader):
 
 def parse_yaml(text: str, source: str, limits: YamlLimits) -> Any:
     """The document in ``text`` (safe types only), composed under ``limits``; FileRefused."""
-    loader = _BoundedLoader(text, limits)
+    loader = None
     try:
+        loader = _BoundedLoader(text, limits)  # its reader already refuses control characters
         return loader.get_single_data()
     except _Refusal as r:
         raise FileRefused(source, r.rule, r.got, r.allowed) from None
@@ -269,7 +271,8 @@ def parse_yaml(text: str, source: str, limits: YamlLimits) -> Any:
         raise FileRefused(source, "yaml", f"a value that cannot be read: {clip(str(e), 120)}",
                           "valid YAML scalars") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def load_yaml(path: str | os.PathLike[str], limits: YamlLimits) -> Any:

@@ -15,7 +15,8 @@ def test_every_target_prints_one_line_and_passes(capsys):
     assert [ln.split()[0] for ln in lines[:-1]] == list(fuzz.TARGETS)
     for ln in lines[:-1]:
         assert "crashes 0" in ln and "corrupted-accepted 0" in ln and ln.endswith("ok")
-    assert lines[-1].startswith("fuzz: 6 targets, seed 5") and lines[-1].endswith("PASS")
+    assert lines[-1].startswith(f"fuzz: {len(fuzz.TARGETS)} targets, seed 5")
+    assert lines[-1].endswith("PASS")
 
 
 def test_only_and_bad_arguments(capsys):
