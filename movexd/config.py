@@ -42,10 +42,12 @@ class ConfigIssue:
     key: str  # dotted key path, e.g. "limits.torque_limit_nm"
     value: Any
     allowed: str
+    said: str | None = None  # how to show the value, when it is our own description of it
 
     def __str__(self) -> str:
         # key and value may come from a hostile file: both are shown bounded
-        return f"{clip(self.key, 80)}: got {brief(self.value)}; allowed: {self.allowed}"
+        got = clip(self.said) if self.said is not None else brief(self.value)
+        return f"{clip(self.key, 80)}: got {got}; allowed: {self.allowed}"
 
 
 MAX_LISTED = 40  # problems listed in one ConfigError message
@@ -521,7 +523,8 @@ def load_config(path: str | Path, *, check_files: bool = True) -> Config:
     try:
         data = load_yaml(p, CONFIG_YAML)
     except FileRefused as e:
-        raise ConfigError(str(p), [ConfigIssue(f"<{e.rule}>", e.got, e.allowed)]) from None
+        raise ConfigError(str(p), [ConfigIssue(f"<{e.rule}>", e.got, e.allowed,
+                                               said=e.got)]) from None
     return parse_config(data, p.resolve().parent, source=str(p), check_files=check_files)
 
 

@@ -33,6 +33,7 @@ import re
 import reprlib
 import secrets
 import stat
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,12 @@ class _Refusal(Exception):
         self.rule, self.got, self.allowed = rule, got, allowed
 
 
+def _value_error(e: BaseException) -> str:
+    if "integer string conversion" in str(e):  # Python's own guard, worded for a user
+        return f"an integer of more than {sys.get_int_max_str_digits()} digits"
+    return clip(str(e), 160)
+
+
 def _at(mark: Any) -> str:
     return f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "?"
 
@@ -266,9 +273,8 @@ def parse_yaml(text: str, source: str, limits: YamlLimits) -> Any:
         where = f"at {_at(mark)}: " if mark is not None else ""
         raise FileRefused(source, "yaml", clip(f"{where}{problem}", 200), "valid YAML") from None
     except (ValueError, TypeError, OverflowError) as e:
-        # a scalar the constructor cannot build, e.g. an integer of more than 4300 digits or
-        # a date like 2024-13-45
-        raise FileRefused(source, "yaml", f"a value that cannot be read: {clip(str(e), 120)}",
+        # a scalar the constructor cannot build: an integer too long, a date like 2024-13-45
+        raise FileRefused(source, "yaml", f"a value that cannot be read: {_value_error(e)}",
                           "valid YAML scalars") from None
     finally:
         if loader is not None:
@@ -306,8 +312,8 @@ def parse_json(text: str, source: str, limits: JsonLimits) -> Any:
                           f"at most {limits.max_depth} levels")
     try:
         return json.loads(text)
-    except ValueError as e:  # JSONDecodeError, or an integer of more than 4300 digits
-        raise FileRefused(source, "json", clip(str(e), 160), "valid JSON") from None
+    except ValueError as e:  # JSONDecodeError, or an integer too long
+        raise FileRefused(source, "json", _value_error(e), "valid JSON") from None
 
 
 def load_json(path: str | os.PathLike[str], limits: JsonLimits) -> Any:

@@ -434,6 +434,11 @@ HOSTILE_CONFIGS: dict[str, tuple[str, str]] = {
     "loa-500": ("limits:\n  loa_max_percent: 500\n", "limits.loa_max_percent"),
     "nan-limit": ("limits:\n  torque_limit_nm: .nan\n", "limits.torque_limit_nm"),
     "mode-phi-at-start": ("subject:\n  mode: phi\n", "subject.mode"),
+    "alias-cycle": ("link: &l {kind: can, can: *l}\n", "alias"),
+    "deep-nesting": ("link: " + "[" * 200 + "]" * 200 + "\n", "nesting depth"),
+    "oversize": ("# padding\n" * 40_000, "size"),
+    "huge-integer": ("loop:\n  rate_hz: " + "9" * 5000 + "\n", "yaml"),
+    "nul-in-path": ('control:\n  socket: "/tmp/a\\0b"\n', "control.socket"),
 }
 
 HOSTILE_CONTROLLERS: dict[str, Callable[[str], str]] = {
@@ -442,6 +447,16 @@ HOSTILE_CONTROLLERS: dict[str, Callable[[str], str]] = {
     "huge-coefficient": lambda text: text.replace("c_mix: -0.0467", "c_mix: 1.0e300 #", 1),
     "wrong-mode": lambda text: text.replace("mode: phi", "mode: wop", 1),
     "garbage": lambda text: "\x00\xff" * 500,
+    # F5: an alias bomb in provenance (the daemon used to expand it into its telemetry header)
+    "provenance-alias-bomb": lambda text: text[: text.index("provenance:")] + "provenance:\n"
+    + "".join(f"  l{i}: &l{i} [" + ", ".join([f"*l{i - 1}" if i else "x"] * 9) + "]\n"
+              for i in range(8)),
+    "provenance-deep": lambda text: text[: text.index("provenance:")] + "provenance:\n  a: "
+    + "[" * 100 + "]" * 100 + "\n",
+    # a gain a thousand times a fitted one (the first term listed): refused by the command bound
+    "gain-1e3": lambda text: (lambda head, sep, rest: head + sep + rest.split(":", 1)[0]
+                              + ": -1000.0\n" + rest.split("\n", 1)[1])(
+        *text.partition("\nterms:\n")),
 }
 
 
