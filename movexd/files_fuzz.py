@@ -40,6 +40,7 @@ from movexd.safeio import (
     CALIBRATION_JSON,
     CONFIG_YAML,
     CONTROLLER_YAML,
+    RULES,
     FileRefused,
     brief,
     load_json,
@@ -280,10 +281,10 @@ def _reason(e: BaseException) -> str:
     if isinstance(e, FileRefused):
         return e.rule
     if isinstance(e, ConfigError):
-        key = e.errors[0].key if e.errors else ""
-        return key.strip("<>") if key.startswith("<") else "config"
+        key = e.errors[0].key.strip("<>") if e.errors else ""
+        return key if key in RULES else "config"
     if isinstance(e, ControllerFileError):
-        if e.key.startswith("<"):
+        if e.key.strip("<>") in RULES:
             return e.key.strip("<>")
         return "command bound" if "normative" in e.problem else "controller"
     return "calibration"

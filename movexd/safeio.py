@@ -40,9 +40,9 @@ from typing import Any
 
 import yaml
 
-__all__ = ["CALIBRATION_JSON", "CONFIG_YAML", "CONTROLLER_YAML", "FileRefused", "JsonLimits",
-           "UnsafeTarget", "YamlLimits", "brief", "clip", "load_json", "load_yaml", "parse_json",
-           "parse_yaml", "read_bounded", "write_atomic"]
+__all__ = ["CALIBRATION_JSON", "CONFIG_YAML", "CONTROLLER_YAML", "RULES", "FileRefused",
+           "JsonLimits", "UnsafeTarget", "YamlLimits", "brief", "clip", "load_json",
+           "load_yaml", "parse_json", "parse_yaml", "read_bounded", "write_atomic"]
 
 KIB = 1024
 MIB = 1024 * KIB
@@ -71,11 +71,13 @@ CONTROLLER_YAML = YamlLimits(max_bytes=1 * MIB, max_depth=32, max_nodes=50_000)
 CALIBRATION_JSON = JsonLimits(max_bytes=64 * KIB, max_depth=8)
 
 
+RULES = ("file", "size", "encoding", "yaml", "json", "nesting depth", "nodes", "alias")
+
+
 class FileRefused(ValueError):
     """A file refused before or while it was parsed: file, rule, what was found, what is allowed.
 
-    ``rule`` is one of "file", "size", "encoding", "yaml", "json", "nesting depth", "nodes",
-    "alias".
+    ``rule`` is one of RULES.
     """
 
     def __init__(self, path: str, rule: str, got: str, allowed: str) -> None:
@@ -202,8 +204,8 @@ class _BoundedLoader(yaml.SafeLoader):
     """SafeLoader whose composer counts nodes (aliases as their whole subtree) and depth."""
 
     def __init__(self, stream: str, limits: YamlLimits) -> None:
-        super().__init__(stream)
         self._limits = limits
+        super().__init__(stream)
         self._depth = 0
         self._nodes = 0
         # id(node) -> (nodes in its subtree, aliases expanded; height): known once composed
@@ -218,6 +220,16 @@ class _BoundedLoader(yaml.SafeLoader):
                 raise _Refusal("alias", f"*{clip(alias, 40)} at {_at(mark)} stands for {n} "
                                f"nodes, which takes the document past {lim}", allowed)
             raise _Refusal("nodes", f"more than {lim} nodes (at {_at(mark)})", allowed)
+
+    def fetch_flow_collection_start(self, TokenClass: Any) -> None:
+        # The scanner looks up to 1024 characters ahead for a simple key after each '[' or
+        # '{', over every open level: refusing deep flow nesting here, before the composer
+        # would, keeps a file of brackets from costing ~1024^2 steps.
+        lim = self._limits.max_depth
+        if self.flow_level >= lim:
+            raise _Refusal("nesting depth", f"more than {lim} levels (at "
+                           f"{_at(self.get_mark())})", f"at most {lim} levels")
+        super().fetch_flow_collection_start(TokenClass)
 
     def compose_node(self, parent: Any, index: Any) -> Any:
         lim = self._limits.max_depth
