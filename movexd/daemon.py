@@ -20,15 +20,11 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import json
 import math
-import os
 import time
 from array import array
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from firmware_protocol import codec
@@ -36,6 +32,7 @@ from firmware_protocol.client import HandshakeError, RequestError, Stm32Client
 from firmware_protocol.codec import Op, Param, Result, State
 
 from . import __version__
+from .calibration import MAX_ENCODER_ZERO_RAD, Calibration, save_calibration
 from .config import Config
 from .controller import ControllerSpec
 from .estimation import LowPassDifferentiator
@@ -72,39 +69,6 @@ _LINK_WINDOW_NS = 100_000_000
 _LINK_EVERY = 10
 _CAL_INTERRUPTED = ("calibration not applied: the exoskeleton left mode off while it ran (now "
                     "{mode}); the zeros must be taken disarmed. Disarm, stand still and repeat")
-
-
-@dataclass
-class Calibration:
-    """Standing calibration: encoder zeros (rad) and the refined IMU mounting."""
-
-    theta_zero_l: float = 0.0
-    theta_zero_r: float = 0.0
-    mounting: MountingCalibration = field(default_factory=MountingCalibration)
-    source: str = "configured mounting, no standing calibration"
-
-    def to_json(self) -> dict[str, Any]:
-        return {"theta_zero_l_rad": self.theta_zero_l, "theta_zero_r_rad": self.theta_zero_r,
-                "r_thigh_from_sensor": [list(r) for r in self.mounting.r_thigh_from_sensor],
-                "source": self.source}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> Calibration:
-        m = tuple(tuple(float(v) for v in row) for row in d["r_thigh_from_sensor"])
-        zl, zr = float(d["theta_zero_l_rad"]), float(d["theta_zero_r_rad"])
-        if not (math.isfinite(zl) and math.isfinite(zr) and abs(zl) < 0.5 and abs(zr) < 0.5):
-            raise CalibrationError(f"encoder zeros ({zl}, {zr}) rad not finite or beyond ±0.5")
-        return cls(zl, zr, MountingCalibration(m), str(d.get("source", "file")))  # type: ignore[arg-type]
-
-
-def load_calibration(path: Path, configured: MountingCalibration) -> tuple[Calibration, str]:
-    """The stored calibration, or the configured mounting with a note why."""
-    if not path.is_file():
-        return Calibration(mounting=configured), f"no calibration file at {path}"
-    try:
-        return Calibration.from_json(json.loads(path.read_text())), f"loaded {path}"
-    except (OSError, ValueError, KeyError, TypeError, CalibrationError) as e:
-        return Calibration(mounting=configured), f"ignored calibration file {path}: {e}"
 
 
 class _CalSamples:
@@ -592,8 +556,9 @@ class Daemon:
         # a window counted in ticks: exactly what the controller sees, on the daemon's clock
         loop = asyncio.get_running_loop()
         done: asyncio.Future[_CalSamples] = loop.create_future()
-        window = _CalSamples(max(1, round(seconds / self.period_s)),
-                             lambda c: loop.call_soon_threadsafe(_settle, done, c))
+        def finish(c: _CalSamples) -> None:
+            loop.call_soon_threadsafe(_settle, done, c)
+        window = _CalSamples(max(1, round(seconds / self.period_s)), finish)
         await self.run_in_tick(lambda: setattr(self, "_cal_window", window))
         try:
             got = await asyncio.wait_for(done, seconds * 3 + 1.0)
@@ -613,9 +578,10 @@ class Daemon:
                           " (allowed 1.0°); stand still, upright, and repeat")
         zl = sum(j[0] for j in joints) / len(joints)
         zr = sum(j[1] for j in joints) / len(joints)
-        if abs(zl) > 0.35 or abs(zr) > 0.35:
+        if abs(zl) > MAX_ENCODER_ZERO_RAD or abs(zr) > MAX_ENCODER_ZERO_RAD:
             raise Refused(f"hip angles ({math.degrees(zl):.1f}°, {math.degrees(zr):.1f}°) are "
-                          "not upright (allowed ±20°); stand upright and repeat")
+                          f"not upright (allowed ±{math.degrees(MAX_ENCODER_ZERO_RAD):.0f}°); "
+                          "stand upright and repeat")
         base = MountingCalibration.from_axes(self.cfg.imu.mounting.forward,
                                              self.cfg.imu.mounting.right,
                                              self.cfg.imu.mounting.distal)
@@ -640,15 +606,7 @@ class Daemon:
                                     pr + old.theta_zero_r - cal.theta_zero_r)
             self.cal = cal
         await self.run_in_tick(apply)
-        path = self.cfg.calibration.file
-        saved = str(path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cal.to_json(), indent=1))
-            os.replace(tmp, path)
-        except OSError as e:
-            saved = f"not saved ({e}); applies until restart"
+        saved = save_calibration(self.cfg.calibration.file, cal)
         return {"theta_zero_l_rad": zl, "theta_zero_r_rad": zr, "imu": self.imu is not None,
                 "saved": saved, "samples": {"joint": len(joints), "imu": len(imu)}}
 

@@ -23,12 +23,13 @@ from firmware_protocol import codec
 from firmware_protocol.client import HandshakeError, RequestError, Stm32Client
 
 from . import __version__
+from .calibration import load_calibration
 from .config import Config
 from .control import ControlServer
 from .control import Refused as ControlRefused
 from .control.server import socket_in_use
 from .controller import ControllerFileError, ControllerSpec, load_controller
-from .daemon import BenchRecorder, Daemon, load_calibration
+from .daemon import BenchRecorder, Daemon
 from .imu import ImuError, MountingCalibration
 from .instance import DeviceLocks, InstanceLocked, device_key, lock_dir
 from .logging import configure as configure_logging
