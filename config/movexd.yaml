@@ -79,6 +79,8 @@ telemetry:
 
 log:
   level: info                # debug | info | warning | error
+  format: console            # console (key=value) | json (one object a line); under systemd
+                             # each line carries its priority (journalctl -p err shows faults)
 
 calibration:
   file: /var/lib/movexd/calibration.json   # written by `movexctl calibrate`; read at start

@@ -46,7 +46,7 @@ controllers:
   phi: controllers/phi.yaml
 
 control:
-  socket: ../.run/control.sock       # beside the checkout, not /run
+  socket: ../.run/control.sock       # not /run: usable without root
   group: movex
 
 telemetry:
@@ -56,6 +56,7 @@ telemetry:
 
 log:
   level: info
+  format: console
 
 calibration:
   file: ../.run/calibration.json

@@ -12,8 +12,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .config import DEFAULT_CONFIG_PATH, Config, ConfigError, check_config_main, load_config
+from .config import (
+    DEFAULT_CONFIG_PATH,
+    DEFAULT_LOG_FORMAT,
+    LOG_FORMATS,
+    MODES,
+    Config,
+    ConfigError,
+    check_config_main,
+    load_config,
+)
+from .logging import configure as configure_logging
+from .programs import add_version
 
 EXIT_CONFIG = 2
 EXIT_STARTUP = 3
@@ -48,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-telemetry", action="store_true", help="record no telemetry")
     p.add_argument("--status-interval", type=float, default=None, metavar="S",
                    help="print a status line every S seconds (default 1 with --sim, else off)")
-    p.add_argument("--sim-mode", choices=("off", "zero", "wop", "phi"), default="off",
+    p.add_argument("--sim-mode", choices=MODES, default="off",
                    help="with --sim: arm and enter this mode once up (the demo uses phi)")
     p.add_argument("--sim-still", action="store_true",
                    help="with --sim: the simulated subject stands still and upright (for "
@@ -57,24 +67,47 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --sim: inject a simulator fault S seconds after start "
                         "(STM32 kinds as in `movex-sim stm32 --help`; imu-stop, imu-resume, "
                         "imu-nan, imu-invalid, imu-corrupt; stall=MS blocks the tick thread MS ms)")
+    p.add_argument("--log-format", choices=LOG_FORMATS, default=None,
+                   help="console (key=value) or json lines (overrides log.format; default "
+                        f"{DEFAULT_LOG_FORMAT})")
     p.add_argument("--bench-json", type=Path, default=None,
                    help=argparse.SUPPRESS)  # per-tick timings for `make bench`
-    p.add_argument("--version", action="version", version=f"movexd {__version__}")
+    add_version(p)
     return p
+
+
+def completion_parser() -> argparse.ArgumentParser:
+    """The daemon's options plus ``check-config`` as a subcommand, for shell completion."""
+    p = build_parser()
+    sub = p.add_subparsers(dest="command")
+    add_check_config_args(sub.add_parser("check-config",
+                                         help="validate a configuration and the files it names"))
+    return p
+
+
+def add_check_config_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("--root", type=Path, default=None, metavar="DIR",
+                   help="resolve the configuration's absolute paths inside DIR (a staged "
+                        "install, e.g. the DESTDIR of make install)")
+    p.add_argument("path", type=Path, metavar="FILE", help="the configuration file")
+    return p
+
+
+def build_check_config_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="movexd check-config",
+        description="Validate a configuration and the files it names (controllers, "
+                    "calibration, directories). Exit 0 and print OK only if all of it is "
+                    "valid; exit 1 with every problem listed if not.")
+    add_version(p, "movexd")
+    return add_check_config_args(p)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "check-config":
-        cp = argparse.ArgumentParser(prog="movexd check-config",
-                                     description="Validate a configuration file; exit 0 if "
-                                                 "valid, 1 with every problem listed if not.")
-        cp.add_argument("path", type=Path)
-        a = cp.parse_args(argv[1:])
-        rc = check_config_main(a.path)
-        if rc == 0:
-            rc = _check_controllers(a.path)
-        return rc
+        a = build_check_config_parser().parse_args(argv[1:])
+        return check_config_main(a.path, root=a.root)
     args = build_parser().parse_args(argv)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         print(f"movexd: --duration must be a positive number of seconds, got {args.duration}",
@@ -87,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"movexd: {e}", file=sys.stderr)
         return EXIT_CONFIG
     cfg = _override(cfg, args)
+    configure_logging(cfg.log.level, fmt=cfg.log.format)
     from .runtime import Runtime, StartupError
 
     try:
@@ -98,32 +132,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _override(cfg: Config, args: argparse.Namespace) -> Config:
-    control, telemetry = cfg.control, cfg.telemetry
+    control, telemetry, log = cfg.control, cfg.telemetry, cfg.log
+    if args.log_format is not None:
+        log = dataclasses.replace(log, format=args.log_format)
     if args.socket is not None:
         control = dataclasses.replace(control, socket=args.socket)
     if args.telemetry_dir is not None:
         telemetry = dataclasses.replace(telemetry, dir=args.telemetry_dir)
-    return dataclasses.replace(cfg, control=control, telemetry=telemetry)
-
-
-def _check_controllers(path: Path) -> int:
-    from .controller import ControllerFileError, load_controller
-
-    cfg = load_config(path)
-    rc = 0
-    for name in ("wop", "phi"):
-        try:
-            spec = load_controller(getattr(cfg.controllers, name))
-            if spec.mode != name:
-                print(f"{path}: controllers.{name}: file {spec.path} is a {spec.mode} "
-                      f"controller; allowed: a {name} controller file", file=sys.stderr)
-                rc = 1
-        except ControllerFileError as e:
-            print(f"{path}: controllers.{name}: {e}", file=sys.stderr)
-            rc = 1
-    if rc == 0:
-        print(f"{path}: controllers ok")
-    return rc
+    return dataclasses.replace(cfg, control=control, telemetry=telemetry, log=log)
 
 
 def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> None:

@@ -11,17 +11,20 @@ fraction here (``loa_max=0.60``).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from .imu.attitude import CalibrationError, MountingCalibration
+from .logging import DEFAULT_FORMAT as DEFAULT_LOG_FORMAT
+from .logging import FORMATS as LOG_FORMATS
 
 # The Movex actuator's continuous torque rating (N·m). A hard ceiling: configuration may only go
 # lower. The STM32 enforces its own compiled ceiling too; this is the Pi's copy.
@@ -182,6 +185,7 @@ class CalibrationConfig:
 @dataclass(frozen=True, slots=True)
 class LogConfig:
     level: str = "info"
+    format: str = DEFAULT_LOG_FORMAT  # console (key=value) or json, one event a line
 
 
 @dataclass(frozen=True, slots=True)
@@ -474,8 +478,9 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
                                     integer=True, unit="records")),
     )
 
-    d = r.section(data, "log", "", ("level",))
-    log = LogConfig(level=r.string(d, "level", "log.", "info", LOG_LEVELS))
+    d = r.section(data, "log", "", ("level", "format"))
+    log = LogConfig(level=r.string(d, "level", "log.", "info", LOG_LEVELS),
+                    format=r.string(d, "format", "log.", DEFAULT_LOG_FORMAT, LOG_FORMATS))
 
     d = r.section(data, "calibration", "", ("file",))
     calibration = CalibrationConfig(
@@ -510,18 +515,120 @@ def load_config(path: str | Path, *, check_files: bool = True) -> Config:
     return parse_config(data, p.resolve().parent, source=str(p), check_files=check_files)
 
 
-def check_config_main(path: str | Path, *, out: Callable[[str], None] | None = None,
+def config_under_root(cfg: Config, root: str | Path) -> Config:
+    """``cfg`` with each absolute path moved inside ``root`` (a staged install, e.g. DESTDIR).
+
+    ``/etc/movexd/controllers/wop.yaml`` becomes ``ROOT/etc/movexd/controllers/wop.yaml``.
+    Paths already inside ``root`` (relative ones, resolved against the directory of a config
+    file that lies in the stage) stay as they are.
+    """
+    base = Path(root).resolve()
+
+    def inside(p: Path) -> Path:
+        if not p.is_absolute() or p.is_relative_to(base):
+            return p
+        return base / p.relative_to(p.anchor)
+
+    return replace(
+        cfg,
+        controllers=replace(cfg.controllers, wop=inside(cfg.controllers.wop),
+                            phi=inside(cfg.controllers.phi)),
+        control=replace(cfg.control, socket=inside(cfg.control.socket)),
+        telemetry=replace(cfg.telemetry, dir=inside(cfg.telemetry.dir)),
+        calibration=replace(cfg.calibration, file=inside(cfg.calibration.file)))
+
+
+def _dir_issue(key: str, directory: Path) -> ConfigIssue | None:
+    """A directory the daemon creates at start: wrong only if something else is in the way."""
+    p = directory
+    while not p.exists():
+        if p.parent == p:
+            return None
+        p = p.parent
+    if p.is_dir():
+        return None
+    what = "the path" if p == directory else f"{p} (on the way to it)"
+    return ConfigIssue(key, str(directory), f"a directory the daemon can create; {what} is "
+                                            "a file")
+
+
+def deployment_issues(cfg: Config) -> tuple[list[ConfigIssue], list[str]]:
+    """What the files a valid configuration names would make the daemon refuse or ignore.
+
+    Returns (problems, notes): the controller files (present, valid, of the right mode), the
+    calibration file (valid if present), and the telemetry and socket directories (nothing
+    that is not a directory in their way). Notes say what the daemon will create itself.
+    """
+    from .controller import ControllerFileError, load_controller
+    from .daemon import Calibration
+
+    issues: list[ConfigIssue] = []
+    notes: list[str] = []
+    for name in ("wop", "phi"):
+        key, path = f"controllers.{name}", getattr(cfg.controllers, name)
+        if not path.is_file():
+            issues.append(ConfigIssue(key, str(path), "an existing controller file"))
+            continue
+        try:
+            spec = load_controller(path)
+        except ControllerFileError as e:
+            issues.append(ConfigIssue(key, str(path),
+                                      f"a valid controller file (its {e.key}: {e.problem})"))
+            continue
+        if spec.mode != name:
+            issues.append(ConfigIssue(key, str(path), f"a {name} controller file (this one is "
+                                                      f"a {spec.mode} controller)"))
+    cal = cfg.calibration.file
+    if cal.exists():
+        try:
+            Calibration.from_json(json.loads(cal.read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError, TypeError, RecursionError,
+                CalibrationError) as e:
+            issues.append(ConfigIssue("calibration.file", str(cal),
+                                      "a calibration written by `movexctl calibrate`, or no "
+                                      f"file (the daemon would ignore this one: {e})"))
+    else:
+        notes.append(f"no calibration file yet ({cal}): `movexctl calibrate` writes it")
+    for key, directory in (("telemetry.dir", cfg.telemetry.dir),
+                           ("control.socket", cfg.control.socket.parent)):
+        issue = _dir_issue(key, directory)
+        if issue is not None:
+            issues.append(issue)
+        elif not directory.is_dir():
+            notes.append(f"{key}: {directory} does not exist yet; created at start")
+    return issues, notes
+
+
+def check_config_main(path: str | Path, *, root: str | Path | None = None,
+                      out: Callable[[str], None] | None = None,
                       err: Callable[[str], None] | None = None) -> int:
-    """``movexd check-config PATH``: print every problem; 0 if valid, 1 if not."""
+    """``movexd check-config [--root DIR] PATH``: 0 and "OK" only if every check passes.
+
+    Every check runs before anything is printed: the file itself, then the files and
+    directories it names (:func:`deployment_issues`), inside ``root`` if given. Problems go to
+    ``err`` all at once and the result is 1; "OK" goes to ``out`` only with 0.
+    """
     out = out or (lambda s: print(s, file=sys.stdout))
     err = err or (lambda s: print(s, file=sys.stderr))
     try:
-        cfg = load_config(path, check_files=True)
+        # Under a root the named files are looked for only once the paths are moved inside it.
+        cfg = load_config(path, check_files=root is None)
     except ConfigError as e:
         err(str(e))
+        return 1
+    if root is not None:
+        if not Path(root).is_dir():
+            err(f"{path}: --root {root} is not a directory")
+            return 1
+        cfg = config_under_root(cfg, root)
+    issues, notes = deployment_issues(cfg)
+    if issues:
+        err(str(ConfigError(str(path), issues)))
         return 1
     lim = cfg.limits
     out(f"{path}: OK (link {cfg.link.kind}, loop {cfg.loop.rate_hz} Hz, torque limit "
         f"{lim.torque_limit_nm:g} N·m, LOA max {lim.loa_max * 100:g} %, "
-        f"IMU {'on' if cfg.imu.enabled else 'off'})")
+        f"IMU {'on' if cfg.imu.enabled else 'off'}, controllers "
+        f"{cfg.controllers.wop.name} and {cfg.controllers.phi.name})"
+        + "".join(f"\n  note: {n}" for n in notes))
     return 0

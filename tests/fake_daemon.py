@@ -32,6 +32,8 @@ class FakeDaemon:
         self.loa_max = loa_max_percent
         self.imu = imu
         self.moving = False
+        self.unworn = False  # the config flag that allows test_torque
+        self.mode_sticks = True  # False: a mode request is accepted but does not take effect
         self.faults: list[dict[str, Any]] = []
         self.past: list[dict[str, Any]] = []
         self.calls: list[tuple[str, dict[str, Any]]] = []
@@ -52,8 +54,10 @@ class FakeDaemon:
             raise Refused("mode phi needs the IMU, and none is configured")
         if mode != "off" and not self.armed:
             raise Refused(f"cannot enter {mode}: not armed (movexctl arm)")
+        if not self.mode_sticks:  # e.g. a latched fault keeps it in off
+            return {"mode": self.mode, "message": f"mode {self.mode}"}
         self.mode = mode
-        return {"message": f"mode {mode}"}
+        return {"mode": mode, "message": f"mode {mode}"}
 
     def op_loa(self, percent: float) -> dict[str, Any]:
         if percent > self.loa_max:
@@ -90,6 +94,13 @@ class FakeDaemon:
         if self.moving:
             raise Refused("the wearer is moving (gyro 0.8 rad/s > 0.05): stand still")
         return {"message": "calibrated"}
+
+    def op_test_torque(self, joint: str, torque_nm: float, seconds: float) -> dict[str, Any]:
+        if not self.unworn:
+            raise Refused("test_torque needs subject.unworn: true in the configuration "
+                          "(nobody wears the device)")
+        return {"joint": joint, "torque_nm": torque_nm, "seconds": seconds,
+                "message": f"{joint} hip: {torque_nm:g} N·m for {seconds:g} s"}
 
     def op_telemetry(self, max: int = 100, since_ns: int = 0) -> dict[str, Any]:
         rows = []

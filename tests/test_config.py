@@ -119,15 +119,32 @@ def test_config_is_frozen():
         cfg.limits.torque_limit_nm = 99  # type: ignore[misc]
 
 
+def _controllers(d: Path) -> None:
+    (d / "controllers").mkdir(parents=True, exist_ok=True)
+    for name in ("wop", "phi"):
+        src = REPO / "config" / "controllers" / f"{name}.yaml"
+        (d / "controllers" / f"{name}.yaml").write_text(src.read_text())
+
+
+class _Out:
+    def __init__(self) -> None:
+        self.out: list[str] = []
+        self.err: list[str] = []
+
+    def run(self, path, **kw) -> int:
+        return check_config_main(path, out=self.out.append, err=self.err.append, **kw)
+
+
 def test_check_config_cli(tmp_path, capsys):
-    (tmp_path / "w.yaml").write_text("{}\n")
+    _controllers(tmp_path)
     good = tmp_path / "good.yaml"
-    good.write_text("controllers: {wop: w.yaml, phi: w.yaml}\n")
+    good.write_text("controllers: {wop: controllers/wop.yaml, phi: controllers/phi.yaml}\n"
+                    f"calibration: {{file: {tmp_path / 'cal.json'}}}\n")
     assert check_config_main(good) == 0
     assert "OK" in capsys.readouterr().out
 
     bad = tmp_path / "bad.yaml"
-    bad.write_text("controllers: {wop: missing.yaml, phi: w.yaml}\n"
+    bad.write_text("controllers: {wop: missing.yaml, phi: controllers/phi.yaml}\n"
                    "limits: {torque_limit_nm: 20}\nloop: {rate_hz: 50}\n")
     assert check_config_main(bad) != 0
     err = capsys.readouterr().err
@@ -140,3 +157,58 @@ def test_check_config_cli(tmp_path, capsys):
 
     assert check_config_main(tmp_path / "absent.yaml") != 0
     assert "readable" in capsys.readouterr().err
+
+
+def test_check_config_ok_only_when_every_named_file_is_ok(tmp_path):
+    """A controller naming an unknown term: before, "OK" on stdout, the error on stderr, exit 1."""
+    _controllers(tmp_path)
+    cfg = tmp_path / "movexd.yaml"
+    cfg.write_text(f"telemetry: {{dir: {tmp_path / 'tel'}}}\n"
+                   f"control: {{socket: {tmp_path / 'run' / 'c.sock'}}}\n"
+                   f"calibration: {{file: {tmp_path / 'cal.json'}}}\n")
+    phi = tmp_path / "controllers" / "phi.yaml"
+    shipped = phi.read_text()
+    phi.write_text(shipped.replace("terms:\n", "terms:\n  p_bogus: 0.1\n", 1))
+    o = _Out()
+    assert o.run(cfg) == 1
+    assert o.out == []
+    assert "controllers.phi" in o.err[0] and "terms.p_bogus: unknown basis term" in o.err[0]
+
+    phi.write_text((tmp_path / "controllers" / "wop.yaml").read_text())  # WOP where PHI goes
+    o = _Out()
+    assert o.run(cfg) == 1 and o.out == [] and "a phi controller file" in o.err[0]
+    phi.write_text(shipped)
+
+    cal = tmp_path / "cal.json"
+    cal.write_text('{"theta_zero_l_rad": 0.1}')  # not what calibrate writes
+    (tmp_path / "tel").write_text("")  # a file where the telemetry directory goes
+    o = _Out()
+    assert o.run(cfg) == 1 and o.out == []
+    assert "calibration.file" in o.err[0] and "telemetry.dir" in o.err[0]
+    assert "2 configuration error(s)" in o.err[0]
+
+    cal.unlink()
+    (tmp_path / "tel").unlink()
+    o = _Out()
+    assert o.run(cfg) == 0 and o.err == []
+    assert o.out[0].startswith(f"{cfg}: OK") and "no calibration file yet" in o.out[0]
+    assert "created at start" in o.out[0]
+
+
+def test_check_config_root_resolves_absolute_paths_inside(tmp_path):
+    stage = tmp_path / "stage"
+    _controllers(stage / "etc" / "movexd")
+    cfg = stage / "etc" / "movexd" / "movexd.yaml"
+    cfg.write_text("controllers: {wop: /etc/movexd/controllers/wop.yaml, "
+                   "phi: controllers/phi.yaml}\n")
+    o = _Out()
+    assert o.run(cfg) == 1  # /etc/movexd/controllers/wop.yaml on this machine: absent
+    assert "controllers.wop" in o.err[0] and "/etc/movexd/controllers/wop.yaml" in o.err[0]
+    o = _Out()
+    assert o.run(cfg, root=stage) == 0, o.err
+    (stage / "var").write_text("")  # /var/lib/movexd/telemetry inside the stage: blocked
+    o = _Out()
+    assert o.run(cfg, root=stage) == 1
+    assert f"{stage}/var (on the way to it) is a file" in o.err[0]
+    o = _Out()
+    assert o.run(cfg, root=tmp_path / "nowhere") == 1 and "not a directory" in o.err[0]

@@ -332,7 +332,7 @@ def test_outsider_refused_by_peer_credentials(sock_path, outsider):
         # The same user with the group as a supplementary group is let in.
         r = _ctl_as(user, sock_path, (group.gr_gid,), "status")
         assert r.returncode == 0, r.stderr
-        assert "mode: off" in r.stdout
+        assert "off, disarmed" in r.stdout
 
 
 def test_outsider_stopped_by_socket_mode(sock_path, outsider):

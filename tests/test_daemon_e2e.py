@@ -179,7 +179,7 @@ def test_fault_zeroes_torque_latches_and_clears_only_to_off(clean, name, mode, i
     OBSERVED.append((inject, mode, f"{f['kind']}: {f['detail']}", ticks, ms))
     print(f"\nFAULT {inject:<17} {mode:<4} -> {f['kind']:<11} {ticks:3d} ticks {ms:6.1f} ms  "
           f"({f['detail']})")
-    assert f"kind='{f['kind']}'" in d.log()  # logged with its cause
+    assert f"kind={f['kind']}" in d.log()  # logged with its cause
 
     # recovery: clear (re-handshaking after a reboot), to off, never to assistance
     r = _clear_retrying(d)
@@ -478,5 +478,5 @@ def test_sigterm_while_assisting_fades_to_zero_and_exits_0(tmp_path):
     assert not (col["flags"][after] & FLAG_FAULT).any(), [ln for ln in out.splitlines()
                                                           if "fault" in ln]
     assert not col["flags"][-1] & FLAG_MCU_ARMED
-    assert "summary:" in out and "event='stopped'" in out
+    assert "summary:" in out and "event=stopped" in out
     print(f"\nSIGTERM fade to zero {fade_s * 1e3:.0f} ms over {len(fading)} ticks")

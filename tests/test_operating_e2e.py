@@ -75,12 +75,13 @@ def test_watchdog_pings_at_half_the_period(walking):
 def test_status_text_and_json(walking):
     r = walking.ctl("status")
     assert r.returncode == 0, r.stderr
-    for needle in ("mode: off", "armed: False", "loa_percent:", "mass_kg: 75", "controller:",
-                   "wop_provenance", "loop:", "rate_hz: 500", "overruns:", "sensors:",
-                   "joint_age_ms", "imu_age_ms", "theta_l:", "theta_r:", "phi:", "tau_l:",
-                   "tau_r:", "faults:", "telemetry:", "dropped_total: 0", "versions:",
-                   "firmware:", "protocol:"):
+    for needle in ("off, disarmed", "LOA:", "body mass:", "75 kg", "controllers:", "wop.yaml",
+                   "loop:", "500 Hz", "overruns", "sensors:", "joint state", "ms old",
+                   "hip angles:", "thigh angle:", "torque:", "N·m", "faults:", "none active",
+                   "telemetry:", "0 dropped", "versions:", "firmware 0.", "protocol 1."):
         assert needle in r.stdout, (needle, r.stdout)
+    for literal in ("True", "False", "None", "{", "[", "'"):  # words and units, no reprs
+        assert literal not in r.stdout, (literal, r.stdout)
     r1, r2 = walking.ctl("status", "--json"), walking.ctl("status", "--json")
     assert r1.returncode == 0 and r2.returncode == 0, r1.stderr + r2.stderr
     a, b = json.loads(r1.stdout), json.loads(r2.stdout)
@@ -291,7 +292,7 @@ def test_outsider_refused_by_the_real_daemon(walking, request):
         assert r.returncode == 4, r
         assert f"neither root nor a member of group {name!r}" in r.stderr
         r = _ctl_as(user, walking.socket, (gid,), "status")  # a member of the group
-        assert r.returncode == 0 and "mode: off" in r.stdout, r
+        assert r.returncode == 0 and "off, disarmed" in r.stdout, r
     finally:
         os.chmod(walking.socket, 0o660)
     assert walking.status()["armed"] is False

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import errno
+import math
 import os
 import socket
+import stat
 from typing import Any
 
 from movexd.control.protocol import HEADER, MAX_RESPONSE_BYTES, decode, encode
 
-__all__ = ["ControlClient", "ControlError", "Unreachable", "DEFAULT_SOCKET", "default_socket"]
+__all__ = ["ControlClient", "ControlError", "Unreachable", "DEFAULT_SOCKET", "default_socket",
+           "check_socket_path", "check_timeout"]
 
 DEFAULT_SOCKET = "/run/movexd/control.sock"
 
@@ -34,24 +37,93 @@ class ControlError(Exception):
         self.code, self.message = code, message
 
 
-def _hint(exc: OSError) -> tuple[str, str]:
-    if isinstance(exc, FileNotFoundError) or exc.errno == errno.ENOENT:
-        return "no such socket", "is movexd running? (systemctl status movexd)"
-    if isinstance(exc, ConnectionRefusedError) or exc.errno == errno.ECONNREFUSED:
-        return "connection refused", "movexd is not running (stale socket); systemctl start movexd"
-    if isinstance(exc, PermissionError) or exc.errno in (errno.EACCES, errno.EPERM):
-        return ("permission denied",
-                "you must be root or in the daemon's group (sudo usermod -aG movex $USER, "
-                "then log in again)")
+# sockaddr_un.sun_path holds 108 bytes with the terminating NUL.
+MAX_SOCKET_PATH_BYTES = 107
+MAX_TIMEOUT_S = 3600.0
+_RUN_HINT = "is movexd running? (systemctl status movexd)"
+_PATH_HINT = ("give the daemon's control socket: control.socket in its configuration, "
+              f"default {DEFAULT_SOCKET} (--socket PATH or MOVEXD_SOCKET)")
+_GROUP_HINT = ("you must be root or in the daemon's group (sudo usermod -aG movex $USER, "
+               "then log in again)")
+
+
+def check_socket_path(path: str) -> str:
+    """``path`` if it can name a Unix socket at all; ValueError saying why not."""
+    if not path:
+        raise ValueError("the socket path is empty")
+    if "\0" in path:
+        raise ValueError("the socket path contains a NUL byte")
+    n = len(os.fsencode(path))
+    if n > MAX_SOCKET_PATH_BYTES:
+        raise ValueError(f"the socket path is {n} bytes long: a Unix socket path holds at most "
+                         f"{MAX_SOCKET_PATH_BYTES}")
+    return path
+
+
+def check_timeout(seconds: float) -> float:
+    """``seconds`` if it is a usable socket timeout; ValueError saying what is allowed."""
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or \
+            not math.isfinite(seconds) or not 0 < seconds <= MAX_TIMEOUT_S:
+        raise ValueError(f"timeout {seconds!s} s is out of range: allowed more than 0 and up "
+                         f"to {MAX_TIMEOUT_S:g} s")
+    return float(seconds)
+
+
+def _what_is(path: str) -> str | None:
+    """What is at ``path`` if it is something other than a socket; None for a socket."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        parent = os.path.dirname(path) or "."
+        return "missing" if os.path.isdir(parent) else f"missing (no directory {parent})"
+    except NotADirectoryError:
+        return "not reachable: a part of the path is not a directory"
+    except PermissionError:
+        return "not reachable: permission denied on a directory on the way"
+    except OSError as exc:
+        return f"not readable ({exc.strerror})"
+    mode = st.st_mode
+    if stat.S_ISSOCK(mode):
+        return None
+    for test, what in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return what
+    return "not a socket"
+
+
+def _hint(path: str, exc: OSError) -> tuple[str, str]:
+    """(reason, hint) for a failed connect or exchange: what the path really is, and why."""
     if isinstance(exc, TimeoutError):
         return "timed out", "movexd is not answering; check journalctl -u movexd"
+    code = exc.errno
+    if code in (errno.ENOENT, errno.ENOTDIR, errno.ECONNREFUSED, errno.EACCES, errno.EPERM):
+        what = _what_is(path)
+        if what is not None and what.startswith("missing"):
+            return f"no such socket: {path} is {what}", _RUN_HINT
+        if what is not None and what.startswith("not reachable"):
+            reason = f"{path} is {what}"
+            return reason, (_GROUP_HINT if "permission" in what else _PATH_HINT)
+        if what is not None:
+            return f"{path} is {what}, not a socket", _PATH_HINT
+        if code == errno.ECONNREFUSED:
+            return ("a socket with no daemon listening (connection refused)",
+                    "movexd is not running and left its socket behind (stale socket): "
+                    "systemctl start movexd")
+        if code in (errno.EACCES, errno.EPERM):
+            return "permission denied", _GROUP_HINT
+    if code == errno.EAGAIN:
+        return "the daemon's connection queue is full", "try again in a moment"
+    if code in (errno.ECONNRESET, errno.EPIPE):
+        return "the daemon closed the connection", "check journalctl -u movexd"
     return exc.strerror or type(exc).__name__, "check journalctl -u movexd"
 
 
 class ControlClient:
     def __init__(self, path: str | None = None, timeout_s: float = 5.0) -> None:
-        self.path = path or default_socket()
-        self.timeout_s = timeout_s
+        self.path = check_socket_path(path or default_socket())
+        self.timeout_s = check_timeout(timeout_s)
         self._sock: socket.socket | None = None
         self._next_id = 1
 
@@ -63,7 +135,7 @@ class ControlClient:
                 sock.connect(self.path)
             except OSError as exc:
                 sock.close()
-                reason, hint = _hint(exc)
+                reason, hint = _hint(self.path, exc)
                 raise Unreachable(self.path, reason, hint) from exc
             self._sock = sock
         return self
@@ -96,7 +168,7 @@ class ControlClient:
             resp = decode(self._recv(length))
         except OSError as exc:
             self.close()
-            reason, hint = _hint(exc)
+            reason, hint = _hint(self.path, exc)
             raise Unreachable(self.path, reason, hint) from exc
         if not isinstance(resp, dict) or "ok" not in resp:
             raise ControlError("bad_response", "the daemon's answer is not a response map")

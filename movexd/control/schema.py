@@ -15,11 +15,15 @@ from typing import Any
 
 __all__ = ["MODES", "OPS", "ArgSpec", "SchemaError", "validate_args", "validate_request",
            "LOA_MIN_PERCENT", "LOA_MAX_PERCENT", "MASS_MIN_KG", "MASS_MAX_KG",
-           "TELEMETRY_MAX_SAMPLES"]
+           "TELEMETRY_MAX_SAMPLES", "JOINTS", "TEST_TORQUE_MAX_NM", "TEST_TORQUE_MAX_S"]
 
 MODES = ("off", "zero", "wop", "phi")
 LOA_MIN_PERCENT, LOA_MAX_PERCENT = 0.0, 100.0
 MASS_MIN_KG, MASS_MAX_KG = 20.0, 150.0
+# `test-torque` (direction and side check on a device nobody wears): small and short.
+JOINTS = ("left", "right")
+TEST_TORQUE_MAX_NM = 2.0
+TEST_TORQUE_MAX_S = 1.0
 TELEMETRY_MAX_SAMPLES = 2000
 MAX_ARGS = 8
 
@@ -60,6 +64,32 @@ def _mode(value: Any) -> str:
         raise SchemaError("invalid_argument",
                           f"mode {shown!r} is unknown: allowed {', '.join(MODES)}")
     return value
+
+
+def _joint(value: Any) -> str:
+    if not isinstance(value, str) or value not in JOINTS:
+        shown = value if isinstance(value, str) else type(value).__name__
+        raise SchemaError("invalid_argument",
+                          f"joint {shown!r} is unknown: allowed {', '.join(JOINTS)}")
+    return value
+
+
+def _test_torque(value: Any) -> float:
+    v = _number("torque_nm", -TEST_TORQUE_MAX_NM, TEST_TORQUE_MAX_NM, "N·m")(value)
+    if v == 0:
+        raise SchemaError("invalid_argument",
+                          "torque_nm 0 N·m would show nothing: allowed a nonzero torque from "
+                          f"-{TEST_TORQUE_MAX_NM:g} to {TEST_TORQUE_MAX_NM:g} N·m")
+    return v
+
+
+def _test_seconds(value: Any) -> float:
+    v = _number("seconds", 0.0, TEST_TORQUE_MAX_S, "s")(value)
+    if v == 0:
+        raise SchemaError("invalid_argument",
+                          f"seconds 0 s is out of range: allowed more than 0 and up to "
+                          f"{TEST_TORQUE_MAX_S:g} s")
+    return v
 
 
 def _count(value: Any) -> int:
@@ -103,6 +133,10 @@ OPS: dict[str, dict[str, ArgSpec]] = {
     "calibrate": {},
     "telemetry": {"max": ArgSpec(_count, required=False),
                   "since_ns": ArgSpec(_since, required=False)},
+    # a short, small torque on one hip, flexion positive; the daemon refuses it unless its
+    # configuration says nobody wears the device (docs/operating.md, "Torque direction")
+    "test_torque": {"joint": ArgSpec(_joint), "torque_nm": ArgSpec(_test_torque),
+                    "seconds": ArgSpec(_test_seconds)},
     # fault injection into the simulators; refused unless the daemon runs with --sim
     "sim_inject": {"kind": ArgSpec(_injection)},
 }

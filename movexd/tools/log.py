@@ -18,6 +18,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from movexd.programs import add_version
 from movexd.telemetry.reader import TelemetryLog, read_logs
 
 __all__ = ["main", "summarize", "detect_cycles", "export_csv"]
@@ -191,6 +192,7 @@ def plot(log: TelemetryLog, out_path: str) -> dict[str, Any]:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="movex-log", description="Analyse movexd telemetry files.")
+    add_version(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     s = sub.add_parser("summary", help="print what a recording contains")
     s.add_argument("files", nargs="+", metavar="FILE")

@@ -21,6 +21,7 @@ from typing import Any, BinaryIO, TextIO
 from movexd.imu.commands import SUPPORTED_BAUDS, describe_command_field
 from movexd.imu.fields import ACK_NACK_DESC, DecodeCounters, decode_packet
 from movexd.imu.mip import Packet, StreamParser
+from movexd.programs import add_version
 
 
 def _jsonable(v: Any) -> Any:
@@ -161,6 +162,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="movex-mip", description=__doc__.split("\n\n")[0])
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("decode", help="decode captured MIP bytes to JSON lines")
     d.add_argument("file", nargs="?", help="capture file, '-' for stdin")

@@ -416,7 +416,7 @@ def disk_full(link: str, tmp: Path) -> CaseResult:
 
 def _summary_ticks(log: str) -> int | None:
     for line in reversed(log.splitlines()):
-        if "event='stopped'" in line and " ticks=" in line:
+        if "event=stopped" in line and " ticks=" in line:
             return int(line.split(" ticks=")[1].split()[0])
     return None
 
@@ -689,7 +689,7 @@ def run_case(kind: str, link: str, tmp: Path) -> CaseResult:
         r = CaseResult(kind, link, False, error=f"{type(e).__name__}: {e}"[:400])
         log = tmp / "daemon.log"
         if log.exists():  # the fault lines of the daemon's log: what it saw, in order
-            faults = [ln for ln in log.read_text().splitlines() if "event='fault'" in ln]
+            faults = [ln for ln in log.read_text().splitlines() if "event=fault" in ln]
             r.error += " | daemon faults: " + " / ".join(
                 ln.split("detail=")[1][:90] for ln in faults[-4:] if "detail=" in ln)
     r.seconds = time.monotonic() - t0

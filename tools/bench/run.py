@@ -146,9 +146,9 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
     ready_ms = None
     faults = None
     for line in log.splitlines():
-        if "event='ready'" in line and "startup_ms=" in line:
+        if "event=ready" in line and "startup_ms=" in line:
             ready_ms = float(line.split("startup_ms=")[1].split()[0])
-        if "event='stopped'" in line and "faults=" in line:
+        if "event=stopped" in line and "faults=" in line:
             faults = line.split("faults=")[1].split("]")[0] + "]"
     # the steady part: skip the first 2 s (arming, cross-fade into PHI)
     period = d["period_ns"]

@@ -152,7 +152,7 @@ def soak(rig: Rig, pid: int, a: argparse.Namespace) -> bool:
     rc = rig.stop()
     ticks = _summary_ticks(rig.log_tail(5000))
     log = read_logs(sorted((rig.tmp / "telemetry").glob("*.msgpack")))
-    stopped = [ln for ln in rig.log_tail(5000).splitlines() if "event='stopped'" in ln]
+    stopped = [ln for ln in rig.log_tail(5000).splitlines() if "event=stopped" in ln]
     overruns = missed = None
     if stopped:
         s = stopped[-1]

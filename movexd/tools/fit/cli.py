@@ -27,6 +27,7 @@ from movexd.controller.files import (
     load_controller,
     save_controller,
 )
+from movexd.programs import add_version
 from movexd.tools.fit import fitting
 from movexd.tools.fit.data import DataError, GaitCycle, SourceInfo, load_sources
 
@@ -35,6 +36,7 @@ TOOL = f"movex-fit {__version__}"
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="movex-fit", description=__doc__.split("\n\n")[0])
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
 
     def data_args(sp: argparse.ArgumentParser) -> None:
