@@ -97,3 +97,11 @@ def test_still_stance_is_not_periodic(tmp_path):
 def test_missing_file(tmp_path, capsys):
     assert main(["summary", str(tmp_path / "nope.msgpack")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_summary_gives_loa_in_percent(tmp_path, capsys):
+    import json
+    path = _record(tmp_path, _gait(), seconds=3)
+    assert main(["summary", "--json", path]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["loa_range_percent"] == [0.0, 35.0] and "loa_range" not in s

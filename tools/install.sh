@@ -41,7 +41,8 @@ install -d -m 0755 "$D$PREFIX/bin" "$D$PREFIX/lib/movexd" "$D$SYSCONFDIR/movexd"
     "$D$UNITDIR" "$D$SYSCONFDIR/sysusers.d" "$D$SYSCONFDIR/udev/rules.d" \
     "$D$SYSCONFDIR/systemd/network" "$D$PREFIX/share/doc/movexd" \
     "$D$PREFIX/share/bash-completion/completions" "$D$PREFIX/share/zsh/site-functions"
-COMMANDS="movexd movexctl movex-log movex-sim movex-mip movex-fit"
+# The command names: one list, movexd/programs.py (stdlib only, so any python3 reads it).
+COMMANDS="$(PYTHONPATH="$SRC" "$PYTHON" -m movexd.completion commands)"
 
 # -- the package, in a venv ----------------------------------------------------------------
 if [ "${MOVEX_SKIP_VENV:-0}" != 1 ]; then

@@ -88,7 +88,8 @@ def summarize(log: TelemetryLog) -> dict[str, Any]:
         modes, counts = np.unique(c["mode"].astype(str), return_counts=True)
         out["mode_share"] = {str(m): round(float(k) / n, 4) for m, k in zip(modes, counts,
                                                                             strict=True)}
-        out["loa_range"] = [float(np.nanmin(c["loa"])), float(np.nanmax(c["loa"]))]
+        out["loa_range_percent"] = [round(100 * float(np.nanmin(c["loa"])), 3),
+                                    round(100 * float(np.nanmax(c["loa"])), 3)]
         for side in ("l", "r"):
             tau = np.abs(c[f"tau_cmd_{side}"])
             out[f"peak_abs_tau_cmd_{side}_nm"] = (round(float(np.nanmax(tau)), 4)
