@@ -27,9 +27,11 @@ values = st.recursive(scalars, lambda inner: st.one_of(
                     inner, max_size=4)), max_leaves=12)
 requests = st.one_of(
     values,
-    st.fixed_dictionaries({"op": st.sampled_from(["loa", "mass", "mode", "telemetry", "arm"])},
+    st.fixed_dictionaries({"op": st.sampled_from(["loa", "mass", "mode", "telemetry", "arm",
+                                                  "test_torque"])},
                           optional={"args": st.dictionaries(
-                              st.sampled_from(["percent", "kg", "mode", "max", "since_ns", "x"]),
+                              st.sampled_from(["percent", "kg", "mode", "max", "since_ns", "x",
+                                               "joint", "torque_nm", "seconds"]),
                               scalars, max_size=3), "id": scalars}),
 )
 

@@ -45,7 +45,12 @@ _API: dict[str, dict[str, tuple[str, bool]]] = {
     "loa": {"percent": ("loa", True)},
     "mass": {"kg": ("mass", True)},
     "telemetry": {"max": ("count", False), "since_ns": ("since", False)},
+    "test_torque": {"joint": ("joint", True), "torque_nm": ("test_nm", True),
+                    "seconds": ("test_s", True)},
 }
+_JOINTS = ("left", "right")
+# test_torque: a nonzero torque within ±2 N·m, for more than 0 and at most 1 s.
+_TEST_NM, _TEST_S = 2.0, 1.0
 _RANGES = {"loa": (0.0, 100.0), "mass": (20.0, 150.0)}
 _MAX_ARGS = 8
 
@@ -64,6 +69,13 @@ def _arg_ok(kind: str, v: Any) -> tuple[bool, Any]:
         return ok, float(v) if ok else None
     if kind == "count":
         return isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 2000, v
+    if kind == "joint":
+        return isinstance(v, str) and v in _JOINTS, v
+    if kind in ("test_nm", "test_s"):
+        real = _real(v) and not (isinstance(v, float) and math.isnan(v))
+        ok = real and (-_TEST_NM <= v <= _TEST_NM and v != 0 if kind == "test_nm"
+                       else 0 < v <= _TEST_S)
+        return ok, float(v) if ok else None
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0, v  # since (ns)
 
 
@@ -143,6 +155,12 @@ def _valid(rng: random.Random) -> dict[str, Any]:
                                                                                     int(hi))
         elif kind == "count":
             args[name] = rng.randint(1, 2000)
+        elif kind == "joint":
+            args[name] = rng.choice(_JOINTS)
+        elif kind == "test_nm":
+            args[name] = rng.choice((-1, 1)) * rng.uniform(0.01, _TEST_NM)
+        elif kind == "test_s":
+            args[name] = rng.uniform(0.01, _TEST_S)
         else:
             args[name] = rng.randint(0, 2**63)
     req: dict[str, Any] = {"op": op}
