@@ -17,9 +17,18 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _version() -> str:
+    from .codec import PROTOCOL_VERSION, SCHEMA_CRC32
+
+    return (f"firmware_protocol: protocol {'.'.join(map(str, PROTOCOL_VERSION))}, "
+            f"schema CRC-32 0x{SCHEMA_CRC32:08X}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m firmware_protocol",
                                  description="Movex wire protocol tools (DBC: movex.dbc)")
+    ap.add_argument("--version", action="version", version=_version(),
+                    help="print the protocol version and schema CRC this package speaks")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     f = sub.add_parser("fuzz", help="fuzz the UART frame parser and print the figures (JSON)")

@@ -19,13 +19,14 @@ Never log from the control tick itself: log from the asyncio side or the telemet
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import math
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, MutableMapping
 from datetime import UTC, datetime
 from enum import Enum
 from pathlib import PurePath
@@ -130,8 +131,8 @@ def under_journald(stream: Any, environ: Mapping[str, str] | None = None) -> boo
 
 
 def _journal_send() -> Callable[..., Any] | None:
-    try:
-        from systemd import journal  # type: ignore[import-not-found]
+    try:  # python3-systemd, optional: not a dependency of the daemon
+        journal = importlib.import_module("systemd.journal")
     except ImportError:
         return None
     return getattr(journal, "send", None)
@@ -162,13 +163,14 @@ class _Pipeline:
         self.render = render_json if fmt == "json" else render_console
         self.sink, self.clock = sink, clock
 
-    def emit(self, event: dict[str, Any]) -> None:
+    def emit(self, event: MutableMapping[str, Any]) -> None:
         level = str(event.get("level", "info")).lower()
         event["level"] = level
         event["ts"] = utc_iso_ms(self.clock())
         self.sink.write(self.render(event), PRIORITIES.get(level, 6), event)
 
-    def __call__(self, _logger: Any, _name: str, event: dict[str, Any]) -> tuple[Any, Any]:
+    def __call__(self, _logger: Any, _name: str,
+                 event: MutableMapping[str, Any]) -> tuple[Any, ...]:
         self.emit(event)
         return (), {}
 

@@ -139,3 +139,12 @@ def test_completion_module_cli():
     r = subprocess.run([sys.executable, "-m", "movexd.completion", "commands"],
                        capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 0 and r.stdout.split() == list(PROGRAMS)
+
+
+def test_firmware_protocol_version_names_what_the_firmware_must_match():
+    from firmware_protocol.codec import PROTOCOL_VERSION, SCHEMA_CRC32
+    r = subprocess.run([sys.executable, "-m", "firmware_protocol", "--version"],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 0
+    assert r.stdout == (f"firmware_protocol: protocol {PROTOCOL_VERSION[0]}.{PROTOCOL_VERSION[1]}"
+                        f", schema CRC-32 0x{SCHEMA_CRC32:08X}\n")
