@@ -111,6 +111,13 @@ def _values_cases(programs: dict[str, Node]) -> list[str]:
     return lines
 
 
+def _values_function(programs: dict[str, Node]) -> str:
+    """The shell function both scripts share: the values an option (or the positionals) take."""
+    cases = "\n".join(_values_cases(programs))
+    return (f'_movex_values() {{  # KEY OPTION (empty: the positionals): the choices, {FILES},'
+            f' or nothing\n  case "$1|$2" in\n{cases}\n  esac\n}}\n')
+
+
 def bash_script(programs: dict[str, Node] | None = None) -> str:
     programs = programs if programs is not None else tree()
     nodes = []
@@ -132,12 +139,7 @@ _movex_node() {{  # KEY: sets _mx_subs, _mx_opts, _mx_vals (options that take a 
   esac
 }}
 
-_movex_values() {{  # KEY OPTION (empty: the positionals): the choices, {FILES}, or nothing
-  case "$1|$2" in
-{chr(10).join(_values_cases(programs))}
-  esac
-}}
-
+{_values_function(programs)}
 _movex() {{
   local cur="${{COMP_WORDS[COMP_CWORD]}}" key="${{COMP_WORDS[0]##*/}}" w i skip=0 v
   local _mx_subs _mx_opts _mx_vals
@@ -199,12 +201,7 @@ _movex_node() {{  # KEY: sets _mx_subs (name:help), _mx_names, _mx_opts, _mx_val
   esac
 }}
 
-_movex_values() {{  # KEY OPTION (empty: the positionals): the choices, {FILES}, or nothing
-  case "$1|$2" in
-{chr(10).join(_values_cases(programs))}
-  esac
-}}
-
+{_values_function(programs)}
 _movex() {{
   local key="${{words[1]:t}}" w v i skip=0
   local -a _mx_subs _mx_names _mx_opts _mx_vals

@@ -1,13 +1,15 @@
 """The command-line programs: their names, their parsers, and the ``--version`` they share.
 
 ``PROGRAMS`` is the one list of commands (pyproject's console scripts must match it; a test
-checks). Each entry builds that program's argparse parser on demand, so shell completions
-(:mod:`movexd.completion`) are generated from the parsers themselves and cannot drift.
+checks). Each entry names the function that builds that program's argparse parser, so shell
+completions (:mod:`movexd.completion`) are generated from the parsers themselves and cannot
+drift.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 from collections.abc import Callable
 
 from . import __version__
@@ -26,45 +28,20 @@ def add_version(parser: argparse.ArgumentParser, prog: str | None = None) -> Non
                         help="print the version and exit")
 
 
-def _movexd() -> argparse.ArgumentParser:
-    from .cli import completion_parser
-    return completion_parser()
-
-
-def _movexctl() -> argparse.ArgumentParser:
-    from .ctl import build_parser
-    return build_parser()
-
-
-def _movex_sim() -> argparse.ArgumentParser:
-    from .simcli import completion_parser
-    return completion_parser()
-
-
-def _movex_mip() -> argparse.ArgumentParser:
-    from .tools.mip import build_parser
-    return build_parser()
-
-
-def _movex_fit() -> argparse.ArgumentParser:
-    from .tools.fit.cli import _parser
-    return _parser()
-
-
-def _movex_log() -> argparse.ArgumentParser:
-    from .tools.log import _parser
-    return _parser()
-
-
-PROGRAMS: dict[str, Callable[[], argparse.ArgumentParser]] = {
-    "movexd": _movexd,
-    "movexctl": _movexctl,
-    "movex-sim": _movex_sim,
-    "movex-mip": _movex_mip,
-    "movex-fit": _movex_fit,
-    "movex-log": _movex_log,
+# command -> (module, function building its parser): imported only when asked for, so that
+# `python -m movexd.completion commands` needs nothing but the standard library.
+PROGRAMS: dict[str, tuple[str, str]] = {
+    "movexd": ("movexd.cli", "completion_parser"),  # the daemon's options and check-config
+    "movexctl": ("movexd.ctl", "build_parser"),
+    "movex-sim": ("movexd.simcli", "completion_parser"),
+    "movex-mip": ("movexd.tools.mip", "build_parser"),
+    "movex-fit": ("movexd.tools.fit.cli", "_parser"),
+    "movex-log": ("movexd.tools.log", "_parser"),
 }
 
 
 def parser_for(prog: str) -> argparse.ArgumentParser:
-    return PROGRAMS[prog]()
+    module, function = PROGRAMS[prog]
+    build: Callable[[], argparse.ArgumentParser] = getattr(importlib.import_module(module),
+                                                           function)
+    return build()

@@ -58,20 +58,14 @@ def _number(name: str, lo: float, hi: float, unit: str) -> Callable[[Any], float
     return check
 
 
-def _mode(value: Any) -> str:
-    if not isinstance(value, str) or value not in MODES:
-        shown = value if isinstance(value, str) else type(value).__name__
-        raise SchemaError("invalid_argument",
-                          f"mode {shown!r} is unknown: allowed {', '.join(MODES)}")
-    return value
-
-
-def _joint(value: Any) -> str:
-    if not isinstance(value, str) or value not in JOINTS:
-        shown = value if isinstance(value, str) else type(value).__name__
-        raise SchemaError("invalid_argument",
-                          f"joint {shown!r} is unknown: allowed {', '.join(JOINTS)}")
-    return value
+def _choice(name: str, choices: tuple[str, ...]) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or value not in choices:
+            shown = value if isinstance(value, str) else type(value).__name__
+            raise SchemaError("invalid_argument",
+                              f"{name} {shown!r} is unknown: allowed {', '.join(choices)}")
+        return value
+    return check
 
 
 def _test_torque(value: Any) -> float:
@@ -123,7 +117,7 @@ class ArgSpec:
 
 OPS: dict[str, dict[str, ArgSpec]] = {
     "status": {},
-    "mode": {"mode": ArgSpec(_mode)},
+    "mode": {"mode": ArgSpec(_choice("mode", MODES))},
     "loa": {"percent": ArgSpec(_number("loa", LOA_MIN_PERCENT, LOA_MAX_PERCENT, "%"))},
     "mass": {"kg": ArgSpec(_number("mass", MASS_MIN_KG, MASS_MAX_KG, "kg"))},
     "arm": {},
@@ -135,7 +129,7 @@ OPS: dict[str, dict[str, ArgSpec]] = {
                   "since_ns": ArgSpec(_since, required=False)},
     # a short, small torque on one hip, flexion positive; the daemon refuses it unless its
     # configuration says nobody wears the device (docs/operating.md, "Torque direction")
-    "test_torque": {"joint": ArgSpec(_joint), "torque_nm": ArgSpec(_test_torque),
+    "test_torque": {"joint": ArgSpec(_choice("joint", JOINTS)), "torque_nm": ArgSpec(_test_torque),
                     "seconds": ArgSpec(_test_seconds)},
     # fault injection into the simulators; refused unless the daemon runs with --sim
     "sim_inject": {"kind": ArgSpec(_injection)},
