@@ -187,15 +187,15 @@ def test_unreachable_hint_says_what_the_path_is(tmp_path):
     cases = {}
     regular = tmp_path / "notes.txt"
     regular.write_text("x")
-    cases[str(regular)] = f"{regular} is a regular file, not a socket"
-    cases[str(tmp_path)] = f"{tmp_path} is a directory, not a socket"
+    cases[str(regular)] = f"at {regular}: it is a regular file, not a socket"
+    cases[str(tmp_path)] = f"at {tmp_path}: it is a directory, not a socket"
     os.mkfifo(tmp_path / "pipe")
-    cases[str(tmp_path / "pipe")] = "is a named pipe, not a socket"
-    cases[str(tmp_path / "absent.sock")] = "no such socket: " + str(tmp_path / "absent.sock") \
-        + " is missing"
-    cases[str(tmp_path / "gone" / "c.sock")] = f"is missing (no directory {tmp_path / 'gone'})"
+    cases[str(tmp_path / "pipe")] = "it is a named pipe, not a socket"
+    cases[str(tmp_path / "absent.sock")] = "no such socket (nothing is there)"
+    cases[str(tmp_path / "gone" / "c.sock")] = \
+        f"no such socket (there is no directory {tmp_path / 'gone'})"
     cases[str(regular / "c.sock")] = "a part of the path is not a directory"
-    cases["/etc/passwd"] = "/etc/passwd is a regular file, not a socket"
+    cases["/etc/passwd"] = "at /etc/passwd: it is a regular file, not a socket"
     for path, needle in cases.items():
         code, _, err = run("--socket", path, "status")
         assert code == 4 and needle in err and "stale" not in err, (path, err)

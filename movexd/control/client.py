@@ -69,19 +69,23 @@ def check_timeout(seconds: float) -> float:
     return float(seconds)
 
 
-def _what_is(path: str) -> str | None:
-    """What is at ``path`` if it is something other than a socket; None for a socket."""
+def _what_is(path: str) -> tuple[str, str] | None:
+    """(kind, words) for what is at ``path`` if it is not a socket; None for a socket.
+
+    kind is "missing", "denied", "unreachable" or "other" (a file that is not a socket).
+    """
     try:
         st = os.stat(path)
     except FileNotFoundError:
         parent = os.path.dirname(path) or "."
-        return "missing" if os.path.isdir(parent) else f"missing (no directory {parent})"
+        return ("missing", "nothing is there" if os.path.isdir(parent)
+                else f"there is no directory {parent}")
     except NotADirectoryError:
-        return "not reachable: a part of the path is not a directory"
+        return "unreachable", "a part of the path is not a directory"
     except PermissionError:
-        return "not reachable: permission denied on a directory on the way"
+        return "denied", "permission denied on a directory on the way"
     except OSError as exc:
-        return f"not readable ({exc.strerror})"
+        return "unreachable", f"it cannot be examined ({exc.strerror})"
     mode = st.st_mode
     if stat.S_ISSOCK(mode):
         return None
@@ -89,8 +93,8 @@ def _what_is(path: str) -> str | None:
                        (stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
                        (stat.S_ISBLK, "a block device")):
         if test(mode):
-            return what
-    return "not a socket"
+            return "other", f"it is {what}, not a socket"
+    return "other", "it is not a socket"
 
 
 def _hint(path: str, exc: OSError) -> tuple[str, str]:
@@ -100,13 +104,11 @@ def _hint(path: str, exc: OSError) -> tuple[str, str]:
     code = exc.errno
     if code in (errno.ENOENT, errno.ENOTDIR, errno.ECONNREFUSED, errno.EACCES, errno.EPERM):
         what = _what_is(path)
-        if what is not None and what.startswith("missing"):
-            return f"no such socket: {path} is {what}", _RUN_HINT
-        if what is not None and what.startswith("not reachable"):
-            reason = f"{path} is {what}"
-            return reason, (_GROUP_HINT if "permission" in what else _PATH_HINT)
         if what is not None:
-            return f"{path} is {what}, not a socket", _PATH_HINT
+            kind, words = what
+            if kind == "missing":
+                return f"no such socket ({words})", _RUN_HINT
+            return words, (_GROUP_HINT if kind == "denied" else _PATH_HINT)
         if code == errno.ECONNREFUSED:
             return ("a socket with no daemon listening (connection refused)",
                     "movexd is not running and left its socket behind (stale socket): "
