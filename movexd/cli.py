@@ -23,6 +23,7 @@ from .config import (
     load_config,
 )
 from .logging import configure as configure_logging
+from .logging import mark_uncaught_errors, print_error
 from .programs import add_version
 
 EXIT_CONFIG = 2
@@ -109,15 +110,16 @@ def main(argv: list[str] | None = None) -> int:
         a = build_check_config_parser().parse_args(argv[1:])
         return check_config_main(a.path, root=a.root)
     args = build_parser().parse_args(argv)
+    mark_uncaught_errors()
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        print(f"movexd: --duration must be a positive number of seconds, got {args.duration}",
-              file=sys.stderr)
+        print_error(f"movexd: --duration must be a positive number of seconds, got "
+                    f"{args.duration}")
         return EXIT_CONFIG
     cfg_path = args.config or (default_sim_config() if args.sim else DEFAULT_CONFIG_PATH)
     try:
         cfg = load_config(cfg_path)
     except ConfigError as e:
-        print(f"movexd: {e}", file=sys.stderr)
+        print_error(f"movexd: {e}")
         return EXIT_CONFIG
     cfg = _override(cfg, args)
     configure_logging(cfg.log.level, fmt=cfg.log.format)
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rt = Runtime.build(cfg, args)
     except StartupError as e:
-        print(f"movexd: {e}", file=sys.stderr)
+        print_error(f"movexd: {e}")
         return e.exit_code
     return asyncio.run(rt.serve())
 

@@ -25,6 +25,7 @@ import logging
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, MutableMapping
 from datetime import UTC, datetime
@@ -35,7 +36,8 @@ from typing import Any, TextIO
 import structlog
 
 __all__ = ["configure", "get_logger", "FORMATS", "DEFAULT_FORMAT", "PRIORITIES", "plain_value",
-           "render_console", "render_json", "utc_iso_ms", "under_journald"]
+           "render_console", "render_json", "utc_iso_ms", "under_journald", "print_error",
+           "mark_uncaught_errors"]
 
 FORMATS = ("console", "json")
 DEFAULT_FORMAT = "console"
@@ -245,6 +247,34 @@ def configure(level: str | int = "info", *, fmt: str | None = None,
             root.removeHandler(h)
     root.addHandler(_StdlibHandler(pipeline))
     root.setLevel(numeric)
+
+
+def print_error(text: str, stream: TextIO | None = None, *, priority: int = 3) -> None:
+    """A message for a person on stderr (a bad config, a failed start). Under journald each
+    of its lines is marked ``priority`` (err), so ``journalctl -p err`` shows it too."""
+    out = stream if stream is not None else sys.stderr
+    prefix = f"<{priority}>" if under_journald(out) else ""
+    out.write("".join(f"{prefix}{line}\n" for line in text.splitlines() or [""]))
+    out.flush()
+
+
+def mark_uncaught_errors() -> None:
+    """Under journald, tracebacks of uncaught exceptions (main or any thread) as priority crit:
+    Python writes them to stderr unmarked, which the journal would file as info."""
+    if not under_journald(sys.stderr):
+        return
+
+    def report(exc_type: Any, exc: Any, tb: Any) -> None:
+        import traceback
+        print_error("".join(traceback.format_exception(exc_type, exc, tb)), priority=2)
+
+    sys.excepthook = report
+
+    def thread_report(args: Any) -> None:
+        if args.exc_type is not SystemExit:
+            report(args.exc_type, args.exc_value, args.exc_traceback)
+
+    threading.excepthook = thread_report
 
 
 def get_logger(name: str | None = None, **fields: Any) -> Any:

@@ -193,3 +193,44 @@ def test_real_daemon_fault_line_has_err_priority_and_utc(tmp_path):
     ts = datetime.strptime(faults[0].split()[0][len("<3>ts="):], "%Y-%m-%dT%H:%M:%S.%fZ")
     assert abs(ts.replace(tzinfo=UTC) - before) < timedelta(seconds=30)
     assert any(ln.startswith("<6>ts=") and " event=ready " in ln for ln in lines)
+
+
+def test_startup_errors_on_stderr_are_err_under_journald(tmp_path, monkeypatch):
+    """A bad config stops the daemon before logging is set up: its lines are <3> all the same."""
+    from movexd import cli
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("limits: {torque_limit_nm: 40}\nloop: {rate_hz: 5}\n")
+    f = _journal_file(tmp_path, monkeypatch)
+    monkeypatch.setattr(sys, "stderr", f)
+    try:
+        assert cli.main(["--config", str(bad)]) == 2
+    finally:
+        f.close()
+    lines = (tmp_path / "journal-stream").read_text().splitlines()
+    assert len(lines) >= 3 and all(ln.startswith("<3>") for ln in lines), lines
+    assert lines[0].startswith("<3>movexd: ")
+    assert any("limits.torque_limit_nm" in ln for ln in lines)
+
+
+def test_uncaught_exceptions_marked_crit_under_journald(tmp_path, monkeypatch):
+    import threading
+
+    from movexd.logging import mark_uncaught_errors
+    f = _journal_file(tmp_path, monkeypatch)
+    monkeypatch.setattr(sys, "stderr", f)
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    monkeypatch.setattr(threading, "excepthook", threading.excepthook)
+    try:
+        mark_uncaught_errors()
+        try:
+            raise RuntimeError("boom")
+        except RuntimeError:
+            sys.excepthook(*sys.exc_info())
+        t = threading.Thread(target=lambda: 1 / 0)
+        t.start()
+        t.join()
+    finally:
+        f.close()
+    lines = (tmp_path / "journal-stream").read_text().splitlines()
+    assert lines and all(ln.startswith("<2>") for ln in lines)
+    assert "<2>RuntimeError: boom" in lines and "<2>ZeroDivisionError: division by zero" in lines
