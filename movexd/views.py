@@ -113,7 +113,7 @@ def _faults_line(f: Any) -> str:
                 "(movexctl faults; movexctl clear)")
     else:
         head = f"ACTIVE {plain(active)}"
-    tail = f"; {plain(past)} earlier" if isinstance(past, int) else ""
+    tail = f"; {plain(past)} past" if isinstance(past, int) else ""
     return head + tail + "".join(f"; {x}" for x in _rest(f, ("active", "past")))
 
 
@@ -241,7 +241,7 @@ def _when(f: Mapping[str, Any]) -> str:
 
 def render_faults(result: Mapping[str, Any]) -> str:
     out = []
-    for title, key in (("active", "active"), ("earlier", "past")):
+    for title, key in (("active", "active"), ("past", "past")):
         items = result.get(key) or []
         out.append(f"{title} faults: {len(items)}")
         for f in items:

@@ -231,7 +231,7 @@ def test_monitor_count(walking):
         assert n > 50
         for label in ("θl", "θr", "φ", "τl", "τr"):
             assert re.search(rf"^ ?{label} .{{40}} ", f, re.M), (label, f)
-    assert "mode=off" in frames[-1]
+    assert "mode off, disarmed" in frames[-1]
 
 
 # -- telemetry ------------------------------------------------------------------------------
@@ -452,7 +452,7 @@ def test_no_imu_and_full_disk_control_continues(tiny_tmpfs):
         tel = st["telemetry"]
         assert tel["last_error"].startswith("ENOSPC") and tel["dropped_total"] > 0
         r = d.ctl("status")
-        assert re.search(r"dropped_total: [1-9]", r.stdout) and "ENOSPC" in r.stdout
+        assert re.search(r"\b[1-9]\d* dropped", r.stdout) and "ENOSPC" in r.stdout
         assert st["versions"]["imu"] == "imu.enabled is false"
         assert d.stop() == 0
         out = d.output()

@@ -44,7 +44,7 @@ def test_status_has_words_and_units_not_literals():
     assert lines["mode"].strip() == "phi, armed"
     assert lines["LOA"].strip() == "20 % (ramping to 35 %, at most 60 %)"
     assert lines["body mass"].strip() == "75 kg"
-    assert lines["faults"].strip() == "none active; 2 earlier"
+    assert lines["faults"].strip() == "none active; 2 past"
     assert lines["hip angles"].strip() == "left 0.484 rad (+27.7°), right 0 rad (0.0°)"
     assert lines["thigh angle"].strip() == "φ not available"
     assert lines["torque"].strip() == "left 3.21 N·m, right 0 N·m"
@@ -66,7 +66,7 @@ def test_status_active_fault_and_disagreeing_board():
     text = render_status(st)
     assert "off, disarmed (the motor board reports armed)" in text
     assert "ACTIVE stale_joint: joint state 32 ms old (movexctl faults; movexctl clear); " \
-           "0 earlier" in text
+           "0 past" in text
 
 
 def test_faults_view():
@@ -78,7 +78,7 @@ def test_faults_view():
     assert text.splitlines() == [
         "active faults: 1",
         "  imu_stale at 2026-05-01 12:00:00.123 UTC: IMU sample 40 ms old",
-        "earlier faults: 1",
+        "past faults: 1",
         "  overrun at monotonic 2.000 s: 5 overruns (theta l 0.1)",
     ]
 
