@@ -11,8 +11,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .config import DEFAULT_CONFIG_PATH, Config, ConfigError, check_config_main, load_config
+from .config import (
+    DEFAULT_CONFIG_PATH,
+    DEFAULT_LOG_FORMAT,
+    LOG_FORMATS,
+    MODES,
+    Config,
+    ConfigError,
+    check_config_main,
+    load_config,
+)
+from .logging import configure as configure_logging
+from .logging import mark_uncaught_errors, print_error
+from .programs import add_version
 from .signals import StopRequested, install_startup_handlers
 
 EXIT_CONFIG = 2
@@ -48,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-telemetry", action="store_true", help="record no telemetry")
     p.add_argument("--status-interval", type=float, default=None, metavar="S",
                    help="print a status line every S seconds (default 1 with --sim, else off)")
-    p.add_argument("--sim-mode", choices=("off", "zero", "wop", "phi"), default="off",
+    p.add_argument("--sim-mode", choices=MODES, default="off",
                    help="with --sim: arm and enter this mode once up (the demo uses phi)")
     p.add_argument("--sim-still", action="store_true",
                    help="with --sim: the simulated subject stands still and upright (for "
@@ -57,33 +68,61 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --sim: inject a simulator fault S seconds after start "
                         "(STM32 kinds as in `movex-sim stm32 --help`; imu-stop, imu-resume, "
                         "imu-nan, imu-invalid, imu-corrupt; stall=MS blocks the tick thread MS ms)")
+    p.add_argument("--log-format", choices=LOG_FORMATS, default=None,
+                   help="console (key=value) or json lines (overrides log.format; default "
+                        f"{DEFAULT_LOG_FORMAT})")
     p.add_argument("--bench-json", type=Path, default=None,
                    help=argparse.SUPPRESS)  # per-tick timings for `make bench`
-    p.add_argument("--version", action="version", version=f"movexd {__version__}")
+    add_version(p)
     return p
+
+
+def completion_parser() -> argparse.ArgumentParser:
+    """The daemon's options plus ``check-config`` as a subcommand, for shell completion."""
+    p = build_parser()
+    sub = p.add_subparsers(dest="command")
+    add_check_config_args(sub.add_parser("check-config",
+                                         help="validate a configuration and the files it names"))
+    return p
+
+
+def add_check_config_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("--root", type=Path, default=None, metavar="DIR",
+                   help="resolve the configuration's absolute paths inside DIR (a staged "
+                        "install, e.g. the DESTDIR of make install)")
+    p.add_argument("path", type=Path, metavar="FILE", help="the configuration file")
+    return p
+
+
+def build_check_config_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="movexd check-config",
+        description="Validate a configuration and the files it names (controllers, "
+                    "calibration, directories). Exit 0 and print OK only if all of it is "
+                    "valid; exit 1 with every problem listed if not.")
+    add_version(p, "movexd")
+    return add_check_config_args(p)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "check-config":
-        cp = argparse.ArgumentParser(prog="movexd check-config",
-                                     description="Validate a configuration file; exit 0 if "
-                                                 "valid, 1 with every problem listed if not.")
-        cp.add_argument("path", type=Path)
-        a = cp.parse_args(argv[1:])
-        return check_config_main(a.path, more=lambda cfg: _controller_problems(a.path, cfg))
+        a = build_check_config_parser().parse_args(argv[1:])
+        return check_config_main(a.path, root=a.root)
     args = build_parser().parse_args(argv)
+    mark_uncaught_errors()
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        print(f"movexd: --duration must be a positive number of seconds, got {args.duration}",
-              file=sys.stderr)
+        print_error(f"movexd: --duration must be a positive number of seconds, got "
+                    f"{args.duration}")
         return EXIT_CONFIG
     cfg_path = args.config or (default_sim_config() if args.sim else DEFAULT_CONFIG_PATH)
     try:
         cfg = load_config(cfg_path)
     except ConfigError as e:
-        print(f"movexd: {e}", file=sys.stderr)
+        print_error(f"movexd: {e}")
         return EXIT_CONFIG
     cfg = _override(cfg, args)
+    configure_logging(cfg.log.level, fmt=cfg.log.format)
     from .runtime import Runtime, StartupError
 
     # from here on no signal ends the process without the teardown (movexd/signals.py)
@@ -91,43 +130,28 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rt = Runtime.build(cfg, args)
     except StartupError as e:
-        print(f"movexd: {e}", file=sys.stderr)
+        print_error(f"movexd: {e}")
         return e.exit_code
     except StopRequested as e:
-        print(f"movexd: {e}", file=sys.stderr)
+        print_error(f"movexd: {e}", priority=5)  # notice: a requested stop, not an error
         return 0
     try:
         return asyncio.run(rt.serve())
     except StopRequested as e:  # arrived before the loop's own handlers were in place
         rt._teardown()
-        print(f"movexd: {e}", file=sys.stderr)
+        print_error(f"movexd: {e}", priority=5)
         return 0
 
 
 def _override(cfg: Config, args: argparse.Namespace) -> Config:
-    control, telemetry = cfg.control, cfg.telemetry
+    control, telemetry, log = cfg.control, cfg.telemetry, cfg.log
+    if args.log_format is not None:
+        log = dataclasses.replace(log, format=args.log_format)
     if args.socket is not None:
         control = dataclasses.replace(control, socket=args.socket)
     if args.telemetry_dir is not None:
         telemetry = dataclasses.replace(telemetry, dir=args.telemetry_dir)
-    return dataclasses.replace(cfg, control=control, telemetry=telemetry)
-
-
-def _controller_problems(path: Path, cfg: Config) -> list[str]:
-    """The controller files the configuration names, loaded as the daemon loads them."""
-    from .controller import ControllerFileError, load_controller
-
-    problems = []
-    for name in ("wop", "phi"):
-        try:
-            spec = load_controller(getattr(cfg.controllers, name))
-        except ControllerFileError as e:
-            problems.append(f"{path}: controllers.{name}: {e}")
-            continue
-        if spec.mode != name:
-            problems.append(f"{path}: controllers.{name}: file {spec.path} is a {spec.mode} "
-                            f"controller; allowed: a {name} controller file")
-    return problems
+    return dataclasses.replace(cfg, control=control, telemetry=telemetry, log=log)
 
 
 def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> None:

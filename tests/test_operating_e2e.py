@@ -75,12 +75,13 @@ def test_watchdog_pings_at_half_the_period(walking):
 def test_status_text_and_json(walking):
     r = walking.ctl("status")
     assert r.returncode == 0, r.stderr
-    for needle in ("mode: off", "armed: False", "loa_percent:", "mass_kg: 75", "controller:",
-                   "wop_provenance", "loop:", "rate_hz: 500", "overruns:", "sensors:",
-                   "joint_age_ms", "imu_age_ms", "theta_l:", "theta_r:", "phi:", "tau_l:",
-                   "tau_r:", "faults:", "telemetry:", "dropped_total: 0", "versions:",
-                   "firmware:", "protocol:"):
+    for needle in ("off, disarmed", "LOA:", "body mass:", "75 kg", "controllers:", "wop.yaml",
+                   "loop:", "500 Hz", "overruns", "sensors:", "joint state", "ms old",
+                   "hip angles:", "thigh angle:", "torque:", "N·m", "faults:", "none active",
+                   "telemetry:", "0 dropped", "versions:", "firmware 0.", "protocol 1."):
         assert needle in r.stdout, (needle, r.stdout)
+    for literal in ("True", "False", "None", "{", "[", "'"):  # words and units, no reprs
+        assert literal not in r.stdout, (literal, r.stdout)
     r1, r2 = walking.ctl("status", "--json"), walking.ctl("status", "--json")
     assert r1.returncode == 0 and r2.returncode == 0, r1.stderr + r2.stderr
     a, b = json.loads(r1.stdout), json.loads(r2.stdout)
@@ -230,7 +231,7 @@ def test_monitor_count(walking):
         assert n > 50
         for label in ("θl", "θr", "φ", "τl", "τr"):
             assert re.search(rf"^ ?{label} .{{40}} ", f, re.M), (label, f)
-    assert "mode=off" in frames[-1]
+    assert "mode off, disarmed" in frames[-1]
 
 
 # -- telemetry ------------------------------------------------------------------------------
@@ -291,7 +292,7 @@ def test_outsider_refused_by_the_real_daemon(walking, request):
         assert r.returncode == 4, r
         assert f"neither root nor a member of group {name!r}" in r.stderr
         r = _ctl_as(user, walking.socket, (gid,), "status")  # a member of the group
-        assert r.returncode == 0 and "mode: off" in r.stdout, r
+        assert r.returncode == 0 and "off, disarmed" in r.stdout, r
     finally:
         os.chmod(walking.socket, 0o660)
     assert walking.status()["armed"] is False
@@ -451,7 +452,7 @@ def test_no_imu_and_full_disk_control_continues(tiny_tmpfs):
         tel = st["telemetry"]
         assert tel["last_error"].startswith("ENOSPC") and tel["dropped_total"] > 0
         r = d.ctl("status")
-        assert re.search(r"dropped_total: [1-9]", r.stdout) and "ENOSPC" in r.stdout
+        assert re.search(r"\b[1-9]\d* dropped", r.stdout) and "ENOSPC" in r.stdout
         assert st["versions"]["imu"] == "imu.enabled is false"
         assert d.stop() == 0
         out = d.output()

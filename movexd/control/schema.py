@@ -17,11 +17,15 @@ from movexd.units import shown
 
 __all__ = ["MODES", "OPS", "ArgSpec", "SchemaError", "validate_args", "validate_request",
            "LOA_MIN_PERCENT", "LOA_MAX_PERCENT", "MASS_MIN_KG", "MASS_MAX_KG",
-           "TELEMETRY_MAX_SAMPLES"]
+           "TELEMETRY_MAX_SAMPLES", "JOINTS", "TEST_TORQUE_MAX_NM", "TEST_TORQUE_MAX_S"]
 
 MODES = ("off", "zero", "wop", "phi")
 LOA_MIN_PERCENT, LOA_MAX_PERCENT = 0.0, 100.0
 MASS_MIN_KG, MASS_MAX_KG = 20.0, 150.0
+# `test-torque` (direction and side check on a device nobody wears): small and short.
+JOINTS = ("left", "right")
+TEST_TORQUE_MAX_NM = 2.0
+TEST_TORQUE_MAX_S = 1.0
 TELEMETRY_MAX_SAMPLES = 2000
 MAX_ARGS = 8
 
@@ -57,12 +61,32 @@ def _number(name: str, lo: float, hi: float, unit: str) -> Callable[[Any], float
     return check
 
 
-def _mode(value: Any) -> str:
-    if not isinstance(value, str) or value not in MODES:
-        shown = value if isinstance(value, str) else type(value).__name__
+def _choice(name: str, choices: tuple[str, ...]) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or value not in choices:
+            shown = value if isinstance(value, str) else type(value).__name__
+            raise SchemaError("invalid_argument",
+                              f"{name} {shown!r} is unknown: allowed {', '.join(choices)}")
+        return value
+    return check
+
+
+def _test_torque(value: Any) -> float:
+    v = _number("torque_nm", -TEST_TORQUE_MAX_NM, TEST_TORQUE_MAX_NM, "N·m")(value)
+    if v == 0:
         raise SchemaError("invalid_argument",
-                          f"mode {shown!r} is unknown: allowed {', '.join(MODES)}")
-    return value
+                          "torque_nm 0 N·m would show nothing: allowed a nonzero torque from "
+                          f"-{TEST_TORQUE_MAX_NM:g} to {TEST_TORQUE_MAX_NM:g} N·m")
+    return v
+
+
+def _test_seconds(value: Any) -> float:
+    v = _number("seconds", 0.0, TEST_TORQUE_MAX_S, "s")(value)
+    if v == 0:
+        raise SchemaError("invalid_argument",
+                          f"seconds 0 s is out of range: allowed more than 0 and up to "
+                          f"{TEST_TORQUE_MAX_S:g} s")
+    return v
 
 
 def _count(value: Any) -> int:
@@ -96,7 +120,7 @@ class ArgSpec:
 
 OPS: dict[str, dict[str, ArgSpec]] = {
     "status": {},
-    "mode": {"mode": ArgSpec(_mode)},
+    "mode": {"mode": ArgSpec(_choice("mode", MODES))},
     "loa": {"percent": ArgSpec(_number("loa", LOA_MIN_PERCENT, LOA_MAX_PERCENT, "%"))},
     "mass": {"kg": ArgSpec(_number("mass", MASS_MIN_KG, MASS_MAX_KG, "kg"))},
     "arm": {},
@@ -106,6 +130,10 @@ OPS: dict[str, dict[str, ArgSpec]] = {
     "calibrate": {},
     "telemetry": {"max": ArgSpec(_count, required=False),
                   "since_ns": ArgSpec(_since, required=False)},
+    # a short, small torque on one hip, flexion positive; the daemon refuses it unless its
+    # configuration says nobody wears the device (docs/operating.md, "Torque direction")
+    "test_torque": {"joint": ArgSpec(_choice("joint", JOINTS)), "torque_nm": ArgSpec(_test_torque),
+                    "seconds": ArgSpec(_test_seconds)},
     # fault injection into the simulators; refused unless the daemon runs with --sim
     "sim_inject": {"kind": ArgSpec(_injection)},
 }

@@ -18,6 +18,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from movexd.programs import add_version
 from movexd.telemetry.reader import TelemetryLog, read_logs
 
 __all__ = ["main", "summarize", "detect_cycles", "export_csv"]
@@ -87,7 +88,8 @@ def summarize(log: TelemetryLog) -> dict[str, Any]:
         modes, counts = np.unique(c["mode"].astype(str), return_counts=True)
         out["mode_share"] = {str(m): round(float(k) / n, 4) for m, k in zip(modes, counts,
                                                                             strict=True)}
-        out["loa_range"] = [float(np.nanmin(c["loa"])), float(np.nanmax(c["loa"]))]
+        out["loa_range_percent"] = [round(100 * float(np.nanmin(c["loa"])), 3),
+                                    round(100 * float(np.nanmax(c["loa"])), 3)]
         for side in ("l", "r"):
             tau = np.abs(c[f"tau_cmd_{side}"])
             out[f"peak_abs_tau_cmd_{side}_nm"] = (round(float(np.nanmax(tau)), 4)
@@ -191,6 +193,7 @@ def plot(log: TelemetryLog, out_path: str) -> dict[str, Any]:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="movex-log", description="Analyse movexd telemetry files.")
+    add_version(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     s = sub.add_parser("summary", help="print what a recording contains")
     s.add_argument("files", nargs="+", metavar="FILE")

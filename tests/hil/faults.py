@@ -419,7 +419,7 @@ def disk_full(link: str, tmp: Path) -> CaseResult:
 
 def _summary_ticks(log: str) -> int | None:
     for line in reversed(log.splitlines()):
-        if "event='stopped'" in line and " ticks=" in line:
+        if "event=stopped" in line and " ticks=" in line:
             return int(line.split(" ticks=")[1].split()[0])
     return None
 
@@ -755,7 +755,7 @@ def signal_case(sig: int) -> Callable[[str, Path], CaseResult]:
             check(rc == 0, f"{signame(sig)}: exit {rc} (the SIGTERM path exits 0): "
                            f"{rig.log_tail(400)}")
             log = rig.log_path.read_text()
-            check(f"signal='{signame(sig)}'" in log, f"{signame(sig)} not named in the log")
+            check(f"signal={signame(sig)}" in log, f"{signame(sig)} not named in the log")
             m = re.search(r"fade_s=([\d.]+)", log)
             check(m is not None and float(m.group(1)) <= 0.3 + 0.05,
                   f"no fade within 0.3 s: {m.group(0) if m else 'no summary'}")
@@ -947,7 +947,7 @@ def run_case(kind: str, link: str, tmp: Path) -> CaseResult:
         r = CaseResult(kind, link, False, error=f"{type(e).__name__}: {e}"[:400])
         log = tmp / "daemon.log"
         if log.exists():  # the fault lines of the daemon's log: what it saw, in order
-            faults = [ln for ln in log.read_text().splitlines() if "event='fault'" in ln]
+            faults = [ln for ln in log.read_text().splitlines() if "event=fault" in ln]
             r.error += " | daemon faults: " + " / ".join(
                 ln.split("detail=")[1][:90] for ln in faults[-4:] if "detail=" in ln)
     r.seconds = time.monotonic() - t0
