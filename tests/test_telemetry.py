@@ -153,7 +153,8 @@ def test_enospc_injected_counts_marks_and_recovers(tmp_path):
         time.sleep(0.05)
     w.close()
     st = w.stats()
-    assert st["dropped_write_error"] > 0 and "ENOSPC" in st["last_error"]
+    # the disk recovered: the error clears, the count of what was lost stays (issue 10)
+    assert st["dropped_write_error"] > 0 and st["last_error"] is None
     log = read_log(files(tmp_path)[0])
     assert not log.errors and log.truncated_bytes == 0  # partial writes were cut back
     assert any(m["reason"] == "write_error" and m["error"] == "ENOSPC" for m in log.markers)
@@ -190,7 +191,8 @@ def test_real_disk_full_tmpfs(tiny_tmpfs):
             time.sleep(0.002)
     w.close()
     st = w.stats()
-    assert st["dropped_write_error"] > 0 and st["last_error"].startswith("ENOSPC")
+    # last_error is None whenever the latest write fitted (a nearly full disk flaps)
+    assert st["dropped_write_error"] > 0 and st["write_errors"] > 0
     assert st["records_written"] + st["dropped_total"] == n
     log = read_log(files(tiny_tmpfs)[0])
     assert not log.errors and log.truncated_bytes == 0
