@@ -1,8 +1,10 @@
 """movex-log: summarise, export and plot movexd telemetry files.
 
-  movex-log summary FILE [FILE ...]
+  movex-log summary FILE [FILE ...] [--json]
   movex-log export FILE [FILE ...] --csv OUT [--parquet OUT]
-  movex-log plot FILE [FILE ...] --out PNG
+  movex-log export FILE [FILE ...] --format csv|parquet|mcap --out OUT
+  movex-log events FILE [FILE ...] [--json]
+  movex-log plot FILE [FILE ...] --out PNG [--start T] [--end T] [--mode M[,M]] [--loa PCT]
 
 Several FILEs are read in order as one recording (a rotated series). Files cut short by a
 crash are read up to their last whole record, and the summary says so.
@@ -16,11 +18,14 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from datetime import UTC, datetime
 from typing import Any
 
 from movexd.telemetry.reader import TelemetryLog, read_logs
+from movexd.tools.gait_events import cycles_from_strikes, heel_strikes
 
-__all__ = ["main", "summarize", "detect_cycles", "export_csv"]
+__all__ = ["main", "summarize", "detect_cycles", "export_csv", "export_parquet",
+           "event_rows", "export_columns"]
 
 
 def _load(paths: Sequence[str]) -> TelemetryLog:
@@ -34,38 +39,13 @@ def _load(paths: Sequence[str]) -> TelemetryLog:
     return log
 
 
-def detect_cycles(t_s: Any, theta_r: Any, min_period_s: float = 0.5, max_period_s: float = 3.0,
-                  max_cv: float = 0.25) -> list[tuple[int, int]]:
-    """Gait cycles as (start, end) index pairs between successive peaks of right-hip flexion.
-
-    Returns [] unless the motion is periodic: at least 3 cycles whose durations vary by less
-    than ``max_cv`` (coefficient of variation) and lie within the period bounds.
-    """
-    import numpy as np
-    t = np.asarray(t_s, dtype=float)
-    x = np.asarray(theta_r, dtype=float)
-    ok = np.isfinite(x)
-    if ok.sum() < 20:
-        return []
-    span = np.nanmax(x) - np.nanmin(x)
-    if not span > 0.05:  # < 3° of motion: standing, not walking
-        return []
-    mid = np.nanmin(x) + 0.6 * span
-    peaks: list[int] = []
-    i, n = 1, len(x)
-    while i < n - 1:
-        if ok[i] and x[i] >= mid and x[i] >= x[i - 1] and x[i] > x[i + 1]:
-            if not peaks or t[i] - t[peaks[-1]] >= min_period_s:
-                peaks.append(i)
-            elif x[i] > x[peaks[-1]]:
-                peaks[-1] = i
-        i += 1
-    if len(peaks) < 4:
-        return []
-    durations = np.diff(t[peaks])
-    if durations.mean() > max_period_s or durations.std() / durations.mean() > max_cv:
-        return []
-    return list(zip(peaks[:-1], peaks[1:], strict=True))
+def detect_cycles(t_s: Any, theta_r: Any, min_period_s: float = 0.5,
+                  max_period_s: float = 3.0) -> list[tuple[int, int]]:
+    """Gait cycles as (start, end) index pairs from one right heel strike to the next
+    (detected from the hip angle: :mod:`movexd.tools.gait_events`); [] when not walking."""
+    strikes = heel_strikes(t_s, theta_r, min_period_s=min_period_s, max_period_s=max_period_s)
+    return cycles_from_strikes(t_s, strikes, min_period_s=min_period_s,
+                               max_period_s=max_period_s)
 
 
 def summarize(log: TelemetryLog) -> dict[str, Any]:
@@ -79,7 +59,20 @@ def summarize(log: TelemetryLog) -> dict[str, Any]:
     for key in ("daemon_version", "controller", "protocol_version", "firmware_version"):
         if key in meta:
             out[key] = meta[key]
+    pairs = log.clock_pairs()
+    out["utc_source"] = pairs.source
+    out["clock_pairs"] = len(log.clocks)
+    if any(p.get("step") for p in log.clocks):
+        out["clock_steps"] = sum(1 for p in log.clocks if p.get("step"))
+    out["events"] = len(log.events)
+    out["faults"] = len(log.faults)
+    if log.sync_edges:
+        out["sync_edges"] = len(log.sync_edges)
     if n:
+        utc = log.utc_ns(c["time_ns"][[0, -1]])
+        if utc is not None:
+            out["start_utc"] = _iso(int(utc[0]))
+            out["end_utc"] = _iso(int(utc[1]))
         t = (c["time_ns"] - c["time_ns"][0]) / 1e9
         duration = float(t[-1]) if n > 1 else 0.0
         out["duration_s"] = round(duration, 3)
@@ -106,12 +99,33 @@ def summarize(log: TelemetryLog) -> dict[str, Any]:
     return out
 
 
+def _iso(utc_ns: int) -> str:
+    return datetime.fromtimestamp(utc_ns // 1000 / 1e6, UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def export_columns(log: TelemetryLog) -> tuple[list[str], dict[str, Any]]:
+    """The export table: ``time_ns``, ``utc_ns`` (from the clock pairs; None if the file
+    has none), then every field of the file in its order."""
+    c = dict(log.columns())
+    utc = log.utc_ns()
+    names = ["time_ns", "utc_ns"] + [f for f in log.fields if f != "time_ns"]
+    c["utc_ns"] = utc if utc is not None else [None] * len(log.records)
+    return names, c
+
+
 def export_csv(log: TelemetryLog, out_path: str) -> int:
+    names, c = export_columns(log)
+    idx = [log.fields.index(n) if n in log.fields else -1 for n in names]
+    utc = c["utc_ns"]
     with open(out_path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(log.fields)
-        for r in log.records:
-            w.writerow(["" if v is None else v for v in r])
+        w.writerow(names)
+        for i, r in enumerate(log.records):
+            row = []
+            for name, k in zip(names, idx, strict=True):
+                v = (utc[i] if name == "utc_ns" else (r[k] if 0 <= k < len(r) else None))
+                row.append("" if v is None else int(v) if name == "utc_ns" else v)
+            w.writerow(row)
     return len(log.records)
 
 
@@ -122,71 +136,38 @@ def export_parquet(log: TelemetryLog, out_path: str) -> int:
     except ImportError:
         raise SystemExit("movex-log: --parquet needs pyarrow, which is not installed "
                          "(pip install 'movexd[parquet]'); --csv works without it") from None
-    c = log.columns()
-    table = pa.table({k: (list(v) if k == "mode" else v) for k, v in c.items()})
+    names, c = export_columns(log)
+    table = pa.table({k: (list(c[k]) if getattr(c[k], "dtype", None) is None
+                          or c[k].dtype == object else c[k]) for k in names})
     pq.write_table(table, out_path)
     return len(log.records)
 
 
-def plot(log: TelemetryLog, out_path: str) -> dict[str, Any]:
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise SystemExit("movex-log: plot needs matplotlib (pip install 'movexd[tools]')") from None
-    import numpy as np
-    if not log.records:
-        raise SystemExit("movex-log: nothing to plot: the file has no records")
-    c = log.columns()
-    t = (c["time_ns"] - c["time_ns"][0]) / 1e9
-    cycles = detect_cycles(t, c["theta_r"])
-    rows = 4 if cycles else 3
-    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.6 * rows), constrained_layout=True)
-    ax = axes[0]
-    for key, label in (("theta_l", "θl"), ("theta_r", "θr"), ("phi", "φ")):
-        ax.plot(t, np.degrees(c[key]), label=label, lw=0.8)
-    ax.set_ylabel("angle (deg)")
-    ax.legend(loc="upper right", ncol=3)
-    ax.set_title(os.path.basename(log.paths[0]) + (f" (+{len(log.paths) - 1} files)"
-                                                    if len(log.paths) > 1 else ""))
-    ax = axes[1]
-    for key, label in (("tau_cmd_l", "τ cmd l"), ("tau_cmd_r", "τ cmd r"),
-                       ("tau_meas_l", "τ meas l"), ("tau_meas_r", "τ meas r")):
-        if np.isfinite(c[key]).any():
-            ax.plot(t, c[key], label=label, lw=0.8, ls="-" if "cmd" in key else ":")
-    ax.set_ylabel("torque (N·m)")
-    ax.legend(loc="upper right", ncol=4)
-    ax = axes[2]
-    modes = ["off", "zero", "wop", "phi"]
-    code = np.array([modes.index(m) if m in modes else -1 for m in c["mode"]])
-    ax.step(t, code, where="post", color="k", lw=1, label="mode")
-    ax.set_yticks(range(len(modes)), modes)
-    ax.set_ylabel("mode")
-    ax2 = ax.twinx()
-    ax2.plot(t, 100 * c["loa"], color="tab:red", lw=1, label="LOA")
-    ax2.set_ylabel("LOA (%)", color="tab:red")
-    ax.set_xlabel("time (s)")
-    for m in log.markers:
-        if m.get("type") == "dropped" and "time_ns" in m:
-            ax.axvline((m["time_ns"] - c["time_ns"][0]) / 1e9, color="orange", lw=0.8)
-    if cycles:
-        ax = axes[3]
-        grid = np.linspace(0, 100, 101)
-        for side, color in (("l", "tab:blue"), ("r", "tab:orange")):
-            curves = []
-            for a, b in cycles:
-                phase = (t[a:b + 1] - t[a]) / (t[b] - t[a]) * 100
-                curves.append(np.interp(grid, phase, c[f"tau_cmd_{side}"][a:b + 1]))
-                ax.plot(grid, curves[-1], color=color, lw=0.4, alpha=0.35)
-            ax.plot(grid, np.nanmean(curves, axis=0), color=color, lw=2, label=f"τ cmd {side}")
-        ax.set_xlabel("gait cycle (%), from peak right-hip flexion")
-        ax.set_ylabel("torque (N·m)")
-        ax.set_title(f"{len(cycles)} gait cycles overlaid")
-        ax.legend(loc="upper right")
-    fig.savefig(out_path, dpi=100)
-    plt.close(fig)
-    return {"cycles": len(cycles), "panels": rows}
+def event_rows(log: TelemetryLog) -> list[dict[str, Any]]:
+    """Operator events and faults in time order, each with utc_ns, uid, op, args, result."""
+    rows = []
+    for e in log.events:
+        rows.append({"type": "event", "utc": _iso(int(e["utc_ns"])), "utc_ns": e["utc_ns"],
+                     "time_ns": e["time_ns"], "uid": e.get("uid"), "op": e.get("op"),
+                     "args": e.get("args") or {}, "result": e.get("result"),
+                     "message": e.get("message")})
+    for f in log.faults:
+        rows.append({"type": "fault", "utc": _iso(int(f["utc_ns"])), "utc_ns": f["utc_ns"],
+                     "time_ns": f["time_ns"], "uid": None, "op": "fault",
+                     "args": {"kind": f.get("kind"), "values": f.get("values") or {}},
+                     "result": "latched", "message": f.get("detail")})
+    rows.sort(key=lambda r: r["time_ns"])
+    return rows
+
+
+def _event_line(r: dict[str, Any]) -> str:
+    args = " ".join(f"{k}={v}" for k, v in r["args"].items() if k != "values")
+    who = "uid -" if r["uid"] is None else f"uid {r['uid']}"
+    text = f"{r['utc']}  {who:<9} {r['op']:<10} {args:<24} {r['result']}"
+    return text + (f"  {r['message']}" if r["message"] else "")
+
+
+EXPORT_FORMATS = ("csv", "parquet", "mcap")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -195,14 +176,78 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("summary", help="print what a recording contains")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.add_argument("--json", action="store_true", help="print JSON")
-    e = sub.add_parser("export", help="export records to CSV (and Parquet with pyarrow)")
+    e = sub.add_parser("export", help="export records to CSV, Parquet (pyarrow) or MCAP (mcap)")
     e.add_argument("files", nargs="+", metavar="FILE")
     e.add_argument("--csv", metavar="OUT")
     e.add_argument("--parquet", metavar="OUT")
-    pl = sub.add_parser("plot", help="plot angles, torques, mode and LOA (+ gait-cycle overlay)")
+    e.add_argument("--format", choices=EXPORT_FORMATS, help="with --out: the format to write")
+    e.add_argument("--out", metavar="OUT", help="with --format: the file to write")
+    ev = sub.add_parser("events", help="list operator events (commands, marks, subject) and "
+                                       "faults")
+    ev.add_argument("files", nargs="+", metavar="FILE")
+    ev.add_argument("--json", action="store_true",
+                    help="one JSON object per line (utc_ns, uid, op, args, result, ...)")
+    pl = sub.add_parser("plot", help="plot angles, torques, mode and LOA, and torque over the "
+                                     "gait cycle per mode and LOA")
     pl.add_argument("files", nargs="+", metavar="FILE")
     pl.add_argument("--out", required=True, metavar="PNG")
+    pl.add_argument("--start", metavar="T", help="from T: seconds from the first record, or a "
+                                                 "UTC time such as 2026-05-01T10:22:05Z")
+    pl.add_argument("--end", metavar="T", help="up to T (same forms as --start)")
+    pl.add_argument("--mode", metavar="M[,M]", help="cycle overlays of these modes only "
+                                                    "(off, zero, wop, phi)")
+    pl.add_argument("--loa", metavar="PCT", help="cycle overlays at this LOA (35: 35 ± 0.5 %%) "
+                                                 "or range (30-40)")
     return p
+
+
+def _export(log: TelemetryLog, args: argparse.Namespace) -> int:
+    if (args.format is None) != (args.out is None):
+        print("movex-log: --format and --out go together (e.g. --format mcap --out x.mcap)",
+              file=sys.stderr)
+        return 2
+    jobs = [(fmt, path) for fmt, path in (("csv", args.csv), ("parquet", args.parquet),
+                                          (args.format, args.out)) if path]
+    if not jobs:
+        print("movex-log: export needs --csv OUT, --parquet OUT or --format FMT --out OUT",
+              file=sys.stderr)
+        return 2
+    for fmt, path in jobs:
+        if fmt == "mcap":
+            from movexd.tools.mcap_export import export_mcap
+            counts = export_mcap(log, path)
+            print(f"{len(log.records)} records, {len(log.events)} events, {len(log.faults)} "
+                  f"faults -> {path} ({', '.join(f'{k} {v}' for k, v in counts.items())})")
+        else:
+            n = export_csv(log, path) if fmt == "csv" else export_parquet(log, path)
+            print(f"{n} records -> {path}")
+    return 0
+
+
+def _plot(log: TelemetryLog, args: argparse.Namespace) -> int:
+    from movexd.tools.logplot import Selection, SelectionError, parse_loa, parse_modes, \
+        parse_when, plot
+    try:
+        sel = Selection(
+            start_ns=None if args.start is None else parse_when(args.start, log, "--start"),
+            end_ns=None if args.end is None else parse_when(args.end, log, "--end"),
+            modes=None if args.mode is None else parse_modes(args.mode),
+            loa_percent=None if args.loa is None else parse_loa(args.loa))
+    except SelectionError as e:
+        print(f"movex-log: {e}", file=sys.stderr)
+        return 2
+    info = plot(log, args.out, sel)
+    if info["groups"]:
+        extra = ", cycles overlaid: " + "; ".join(
+            f"{g['mode']} {g['loa_percent']} % (L {g['cycles_l']}, R {g['cycles_r']})"
+            for g in info["groups"])
+    else:
+        extra = ", no periodic gait found in the selection (no cycle overlay)"
+    ex = {k: v for k, v in info["excluded"].items() if v}
+    if ex:
+        extra += "; strides left out: " + ", ".join(f"{k} {v}" for k, v in ex.items())
+    print(f"plot -> {args.out}{extra}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -222,18 +267,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if log.dropped:
                     print(f"note: the daemon dropped {log.dropped} records (counted in the file)")
         elif args.command == "export":
-            if not args.csv and not args.parquet:
-                print("movex-log: export needs --csv OUT and/or --parquet OUT", file=sys.stderr)
-                return 2
-            if args.csv:
-                print(f"{export_csv(log, args.csv)} records -> {args.csv}")
-            if args.parquet:
-                print(f"{export_parquet(log, args.parquet)} records -> {args.parquet}")
+            return _export(log, args)
+        elif args.command == "events":
+            for r in event_rows(log):
+                print(json.dumps(r, default=str) if args.json else _event_line(r))
         elif args.command == "plot":
-            info = plot(log, args.out)
-            extra = f", {info['cycles']} gait cycles overlaid" if info["cycles"] else \
-                ", no periodic gait found (no cycle overlay)"
-            print(f"plot -> {args.out}{extra}")
+            return _plot(log, args)
     except SystemExit as exc:
         if isinstance(exc.code, str):
             print(exc.code, file=sys.stderr)
@@ -244,5 +283,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
