@@ -460,13 +460,20 @@ class TelemetryWriter:
             if time.monotonic() < self._backoff_until:
                 return False
             name = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-            path = os.path.join(self.directory,
-                                f"{self.prefix}-{name}-{self.files_opened:04d}.msgpack")
-            try:
-                self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC,
-                                   0o640)
-            except OSError as exc:
-                self._fail(exc)
+            # a daemon restarted within the same second finds its first name taken: next index
+            for k in range(self.files_opened, self.files_opened + 100):
+                path = os.path.join(self.directory, f"{self.prefix}-{name}-{k:04d}.msgpack")
+                try:
+                    self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL
+                                       | os.O_CLOEXEC, 0o640)
+                    break
+                except FileExistsError:
+                    continue
+                except OSError as exc:
+                    self._fail(exc)
+                    return False
+            else:
+                self._fail(OSError(errno_mod.EEXIST, f"{path} and 99 names after it exist"))
                 return False
             self.current_file = path
             self.files_opened += 1
