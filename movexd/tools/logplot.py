@@ -174,7 +174,7 @@ def cycle_groups(log: TelemetryLog, sel: Selection) -> CycleGroups:
             if len(ms) != 1 or hi - lo > 2 * LOA_TOLERANCE_PERCENT:
                 out.excluded["transition"] += 1
                 continue
-            m, pct = ms.pop(), 0.5 * (lo + hi)
+            m, pct = ms.pop(), float(np.nanmedian(loa[seg]))
             if (sel.modes is not None and m not in sel.modes) or (
                     sel.loa_percent is not None
                     and not sel.loa_percent[0] <= pct <= sel.loa_percent[1]):
@@ -287,6 +287,7 @@ def plot(log: TelemetryLog, out_path: str, sel: Selection | None = None) -> dict
     for row, ((mode, pct), sides) in enumerate(shown, start=3):
         axn = fig.add_subplot(gs[row, 0])
         axk = fig.add_subplot(gs[row, 1], sharex=axn)
+        peaks: dict[str, float | None] = {}
         for side, color in (("l", "tab:blue"), ("r", "tab:orange")):
             cyc = sides[side]
             if not cyc:
@@ -297,6 +298,8 @@ def plot(log: TelemetryLog, out_path: str, sel: Selection | None = None) -> dict
                 if scale is not None and not np.isfinite(curves).any():
                     continue
                 mu, sd = np.nanmean(curves, axis=0), np.nanstd(curves, axis=0)
+                unit = "nm" if scale is None else "nm_per_kg"
+                peaks[f"peak_abs_mean_{side}_{unit}"] = round(float(np.nanmax(np.abs(mu))), 4)
                 axis.fill_between(grid, mu - sd, mu + sd, color=color, alpha=0.25, lw=0)
                 axis.plot(grid, mu, color=color, lw=2,
                           label=f"τ cmd {side} (n={len(cyc)}), mean ± SD")
@@ -311,7 +314,7 @@ def plot(log: TelemetryLog, out_path: str, sel: Selection | None = None) -> dict
         if not np.isfinite(mass).any():
             axk.text(0.5, 0.5, "body mass unknown", ha="center", transform=axk.transAxes)
         info_groups.append({"mode": mode, "loa_percent": pct, "cycles_l": len(sides["l"]),
-                            "cycles_r": len(sides["r"])})
+                            "cycles_r": len(sides["r"]), **peaks})
     fig.savefig(out_path, dpi=100)
     plt.close(fig)
     return {"cycles": sum(g["cycles_l"] + g["cycles_r"] for g in info_groups),
