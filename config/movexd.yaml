@@ -76,6 +76,23 @@ telemetry:
   dir: /var/lib/movexd/telemetry     # one msgpack record per tick
   rotate_mb: 64              # 1..4096: start a new file past this size
   buffer_records: 4096       # 64..1000000 between the loop and the writer; overflow is counted
+  max_total_mb: 4096         # null: no cap; else >= rotate_mb. The directory's telemetry files
+                             # may take this much: the oldest are removed first (never the
+                             # file being written), each removal logged. ~150 MB/h at 500 Hz
+
+lsl:                         # Lab Streaming Layer outlet (LabRecorder, with EMG and mocap);
+  enabled: false             #   needs pylsl (pip install 'movexd[lsl]'); see docs/operating.md
+  stream_name: movexd        # the name LabRecorder lists; type "Exoskeleton", one channel per
+                             #   numeric tick field; timestamps on LSL's clock (CLOCK_MONOTONIC)
+  markers: true              # also a "Markers" outlet with every operator event as text
+
+sync_pulse:                  # a TTL sync pulse for equipment with a trigger input (EMG, mocap)
+  enabled: false             #   needs the gpiod binding (python3-libgpiod or pip gpiod)
+  chip: /dev/gpiochip0       # the Pi's header GPIOs
+  line: 17                   # 0..511, BCM numbering: GPIO17 is header pin 11 (ground: pin 9)
+  interval_s: 1.0            # 0.1..10: one edge per interval (a square wave, period twice
+                             #   that); every edge is recorded in telemetry with its UTC
+  active_low: false          # true: inverted output
 
 log:
   level: info                # debug | info | warning | error

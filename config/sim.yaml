@@ -53,6 +53,19 @@ telemetry:
   dir: ../.run/telemetry
   rotate_mb: 64
   buffer_records: 4096
+  max_total_mb: 2048
+
+lsl:
+  enabled: false             # true streams the simulated session to LSL (needs pylsl)
+  stream_name: movexd-sim
+  markers: true
+
+sync_pulse:
+  enabled: false             # no GPIO on a development machine
+  chip: /dev/gpiochip0
+  line: 17
+  interval_s: 1.0
+  active_low: false
 
 log:
   level: info

@@ -170,6 +170,29 @@ class TelemetryConfig:
     dir: Path = Path("/var/lib/movexd/telemetry")
     rotate_mb: float = 64.0
     buffer_records: int = 4096
+    # The directory's telemetry files may take this much; the oldest go first (never the one
+    # being written). None: no cap.
+    max_total_mb: float | None = 4096.0
+
+
+@dataclass(frozen=True, slots=True)
+class LslConfig:
+    """A Lab Streaming Layer outlet of the tick records (needs pylsl; off by default)."""
+
+    enabled: bool = False
+    stream_name: str = "movexd"
+    markers: bool = True  # a second outlet with the operator events as string markers
+
+
+@dataclass(frozen=True, slots=True)
+class SyncPulseConfig:
+    """A TTL sync pulse on a GPIO line (needs the gpiod binding; off by default)."""
+
+    enabled: bool = False
+    chip: str = "/dev/gpiochip0"  # the Pi's header GPIOs (BCM numbering for the line)
+    line: int = 17                # BCM GPIO17 = header pin 11
+    interval_s: float = 1.0       # one edge per interval: a square wave of twice that period
+    active_low: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,6 +221,8 @@ class Config:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     log: LogConfig = field(default_factory=LogConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    lsl: LslConfig = field(default_factory=LslConfig)
+    sync_pulse: SyncPulseConfig = field(default_factory=SyncPulseConfig)
     source: Path | None = None  # the file it came from, if any
 
 
@@ -320,6 +345,45 @@ def _mode(r: _Reader, data: Mapping[str, Any], key: str) -> str:
     return "off"
 
 
+def _max_total_mb(r: _Reader, d: Mapping[str, Any]) -> float | None:
+    key = "telemetry.max_total_mb"
+    default = TelemetryConfig().max_total_mb
+    rotate = d.get("rotate_mb", TelemetryConfig().rotate_mb)
+    raw = d.get("max_total_mb", _MISSING)
+    if raw is _MISSING:
+        return default
+    if raw is None:
+        return None
+    lo = float(rotate) if isinstance(rotate, (int, float)) and not isinstance(rotate, bool) \
+        else 1.0
+    allowed = (f"null (no cap) or a number of MB from telemetry.rotate_mb ({lo:g}) to "
+               "10000000")
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not math.isfinite(raw) \
+            or not lo <= raw <= 10_000_000:
+        r.bad(key, raw, allowed)
+        return default
+    return float(raw)
+
+
+def _lsl(r: _Reader, data: Mapping[str, Any]) -> LslConfig:
+    d = r.section(data, "lsl", "", ("enabled", "stream_name", "markers"))
+    return LslConfig(enabled=r.boolean(d, "enabled", "lsl.", False),
+                     stream_name=r.string(d, "stream_name", "lsl.", "movexd"),
+                     markers=r.boolean(d, "markers", "lsl.", True))
+
+
+def _sync_pulse(r: _Reader, data: Mapping[str, Any]) -> SyncPulseConfig:
+    d = r.section(data, "sync_pulse", "", ("enabled", "chip", "line", "interval_s",
+                                           "active_low"))
+    p = "sync_pulse."
+    return SyncPulseConfig(
+        enabled=r.boolean(d, "enabled", p, False),
+        chip=r.string(d, "chip", p, "/dev/gpiochip0"),
+        line=int(r.number(d, "line", p, 17, 0, 511, integer=True, unit="(line offset)")),
+        interval_s=r.number(d, "interval_s", p, 1.0, 0.1, 10.0, unit="s"),
+        active_low=r.boolean(d, "active_low", p, False))
+
+
 def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<config>",
                  check_files: bool = False) -> Config:
     """Validate a decoded YAML document; raise ConfigError listing every problem.
@@ -333,7 +397,7 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     if not isinstance(data, Mapping):
         raise ConfigError(source, [ConfigIssue("<top level>", data, "a mapping of sections")])
     sections = ("link", "imu", "loop", "estimation", "limits", "ramps", "subject", "controllers",
-                "control", "telemetry", "log", "calibration")
+                "control", "telemetry", "log", "calibration", "lsl", "sync_pulse")
     r.unknown(data, "", sections)
 
     # link
@@ -466,13 +530,16 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         group=r.string(d, "group", "control.", "movex"),
     )
 
-    d = r.section(data, "telemetry", "", ("dir", "rotate_mb", "buffer_records"))
+    d = r.section(data, "telemetry", "", ("dir", "rotate_mb", "buffer_records",
+                                          "max_total_mb"))
     telemetry = TelemetryConfig(
         dir=r.path(d, "dir", "telemetry.", Path("/var/lib/movexd/telemetry"), base_dir),
         rotate_mb=r.number(d, "rotate_mb", "telemetry.", 64.0, 1.0, 4096.0, unit="MB"),
         buffer_records=int(r.number(d, "buffer_records", "telemetry.", 4096, 64, 1_000_000,
                                     integer=True, unit="records")),
+        max_total_mb=_max_total_mb(r, d),
     )
+    lsl, sync_pulse = _lsl(r, data), _sync_pulse(r, data)
 
     d = r.section(data, "log", "", ("level",))
     log = LogConfig(level=r.string(d, "level", "log.", "info", LOG_LEVELS))
@@ -485,7 +552,8 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         raise ConfigError(source, r.errors)
     return Config(link=link, imu=imu, loop=loop, estimation=estimation, limits=limits,
                   ramps=ramps, subject=subject, controllers=controllers, control=control,
-                  telemetry=telemetry, log=log, calibration=calibration,
+                  telemetry=telemetry, log=log, calibration=calibration, lsl=lsl,
+                  sync_pulse=sync_pulse,
                   source=Path(source) if source != "<config>" else None)
 
 
