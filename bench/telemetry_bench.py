@@ -2,8 +2,10 @@
 
 1. Tick side: µs per `record()` call (timer overhead subtracted), vs encoding in the tick.
 2. Interference: a 500 Hz loop (sleep to an absolute deadline, the simplest honest loop) run
-   with no telemetry, then recording every tick with the writer thread draining to disk.
-   Lateness = wake − deadline; the writer's effect is the difference between the two runs.
+   with no telemetry, then recording every tick with the writer thread draining to disk, then
+   (with pylsl installed) the same with the LSL outlet fed from the writer thread.
+   Lateness = wake − deadline; the writer's effect is the difference between the runs.
+3. The LSL outlet's work per 16-record chunk on the writer thread (GIL held), p50/p99.
 """
 
 from __future__ import annotations
@@ -85,6 +87,26 @@ def loop(seconds, writer):
     return late
 
 
+def lsl_outlet():
+    try:
+        from movexd.telemetry.lsl import LslOutlet, LslUnavailable
+        return LslOutlet(f"movexd-bench-{os.getpid()}", rate_hz=500)
+    except (ImportError, LslUnavailable) as e:
+        print(f"LSL outlet: not measured ({e})")
+        return None
+
+
+def lsl_chunk_cost(outlet, n=2000):
+    chunk = [rec(i) for i in range(16)]
+    xs = []
+    for _ in range(n):
+        t0 = time.perf_counter_ns()
+        outlet.records(chunk)
+        xs.append((time.perf_counter_ns() - t0) / 1e3)
+    print(f"LSL outlet: one 16-record chunk on the writer thread: p50 "
+          f"{statistics.median(xs):.0f} µs, p99 {pct(xs, 0.99):.0f} µs")
+
+
 def main():
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 10.0
     tick_cost()
@@ -100,13 +122,21 @@ def main():
           f"{statistics.median(chunk):.0f} µs, p99 {pct(chunk, 0.99):.0f} µs")
     d = tempfile.mkdtemp()
     runs = {"no telemetry": [], "writer thread, every tick": []}
+    lsl = lsl_outlet()
+    if lsl is not None:
+        runs["writer thread + LSL outlet"] = []
+        lsl_chunk_cost(lsl)
     st = None
-    for _ in range(3):  # alternate, so VM noise hits both alike
+    for _ in range(3):  # alternate, so VM noise hits all alike
         runs["no telemetry"] += loop(seconds / 3, None)
         w = TelemetryWriter(d, {"bench": True}).start()
         runs["writer thread, every tick"] += loop(seconds / 3, w)
         w.close()
         st = w.stats()
+        if lsl is not None:
+            w = TelemetryWriter(d, {"bench": True}, taps=[lsl]).start()
+            runs["writer thread + LSL outlet"] += loop(seconds / 3, w)
+            w.close()
     for name, xs in runs.items():
         print(f"500 Hz loop lateness, {name}: p50 {statistics.median(xs):.0f} µs, "
               f"p99 {pct(xs, 0.99):.0f} µs, p99.9 {pct(xs, 0.999):.0f} µs, "

@@ -26,6 +26,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from movexd.config import MODES
 from movexd.telemetry.record import FIELDS, REC_EVENT, REC_FAULT, UNITS
 
@@ -75,6 +77,7 @@ class LslOutlet:
         self.fields = tuple(fields)
         self._cols = [i for i, f in enumerate(self.fields) if f != "time_ns"]
         self._t = self.fields.index("time_ns")
+        self._mode = self.fields.index("mode") if "mode" in self.fields else -1
         names = channel_names(self.fields)
         sid = source_id or f"movexd-{stream_name}"
         info = pylsl.StreamInfo(stream_name, STREAM_TYPE, len(names), float(rate_hz),
@@ -95,10 +98,22 @@ class LslOutlet:
         self.pushed = 0
 
     def records(self, chunk: Sequence[Sequence[Any]]) -> None:
-        cols, t = self._cols, self._t
-        rows = [[_value(r[i]) if i < len(r) else math.nan for i in cols] for r in chunk]
-        stamps = [r[t] / 1e9 for r in chunk]
-        self.outlet.push_chunk(rows, stamps)
+        # The Python side of this holds the GIL (the liblsl call releases it): one list
+        # comprehension per record and one numpy conversion per chunk (bench/telemetry_bench.py)
+        nan, n, mode_i, code = math.nan, len(self.fields), self._mode, _MODE_CODE
+        rows = []
+        for r in chunk:
+            row = [nan if v is None else v for v in r]
+            if len(row) != n:
+                row = (row + [nan] * n)[:n]
+            if mode_i >= 0:
+                row[mode_i] = code.get(r[mode_i], nan) if mode_i < len(r) else nan
+            rows.append(row)
+        try:
+            a = np.array(rows, dtype=np.float64)
+        except (TypeError, ValueError):  # a field that is not a number: slow path, NaN for it
+            a = np.array([[_value(v) for v in row] for row in rows], dtype=np.float64)
+        self.outlet.push_chunk(a[:, self._cols], (a[:, self._t] * 1e-9).tolist())
         self.pushed += len(rows)
 
     def side(self, item: Mapping[str, Any]) -> None:
