@@ -78,7 +78,7 @@ telemetry:
   buffer_records: 4096       # 64..1000000 between the loop and the writer; overflow is counted
   max_total_mb: 4096         # null: no cap; else >= rotate_mb. The directory's telemetry files
                              # may take this much: the oldest are removed first (never the
-                             # file being written), each removal logged. ~150 MB/h at 500 Hz
+                             # file being written), each removal logged. ~135 MB/h at 500 Hz
 
 lsl:                         # Lab Streaming Layer outlet (LabRecorder, with EMG and mocap);
   enabled: false             #   needs pylsl (pip install 'movexd[lsl]'); see docs/operating.md
