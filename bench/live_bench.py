@@ -97,8 +97,9 @@ def main() -> None:
               f"{row['tick_cost_p50_us']:.0f} µs p99 {row['tick_cost_p99_us']:.0f} µs, wake "
               f"late p99 {row['wake_late_p99_us']:.0f} µs ({row['ticks']} ticks)")
     base, live = out.values()
-    print(f"movex-live costs the daemon {live['daemon_cpu_s_per_s'] - base['daemon_cpu_s_per_s']:+.3f}"
-          f" CPU s/s; tick cost p99 {live['tick_cost_p99_us'] - base['tick_cost_p99_us']:+.0f} µs")
+    d_cpu = live["daemon_cpu_s_per_s"] - base["daemon_cpu_s_per_s"]
+    d_p99 = live["tick_cost_p99_us"] - base["tick_cost_p99_us"]
+    print(f"movex-live costs the daemon {d_cpu:+.3f} CPU s/s; tick cost p99 {d_p99:+.0f} µs")
     print(json.dumps({"bench": "live", **out}))
 
 

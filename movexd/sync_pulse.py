@@ -44,7 +44,7 @@ class GpiodLine:
                  gpiod: Any = None) -> None:
         if gpiod is None:
             try:
-                import gpiod  # noqa: PLC0415 (optional)
+                import gpiod  # optional
             except ImportError as e:
                 raise SyncPulseUnavailable(
                     "sync_pulse.enabled needs libgpiod's Python binding (apt install "
@@ -53,7 +53,7 @@ class GpiodLine:
         self._offset = line
         try:
             if hasattr(gpiod, "request_lines"):  # libgpiod 2.x binding
-                from gpiod.line import Direction, Value  # noqa: PLC0415
+                from gpiod.line import Direction, Value
                 self._values = (Value.INACTIVE, Value.ACTIVE)
                 self._req = gpiod.request_lines(chip, consumer=CONSUMER, config={
                     line: gpiod.LineSettings(direction=Direction.OUTPUT, active_low=active_low,

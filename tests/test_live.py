@@ -16,9 +16,8 @@ pytest.importorskip("foxglove", reason="foxglove-sdk (the live extra) is not ins
 ws_client = pytest.importorskip("websockets.sync.client",
                                 reason="websockets (a test extra) is not installed")
 
-from tests.fake_daemon import FakeDaemon, serve_in_thread  # noqa: E402
-
 from movexd.tools.topics import FAULTS, TICK_TOPICS  # noqa: E402
+from tests.fake_daemon import FakeDaemon, serve_in_thread  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

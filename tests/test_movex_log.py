@@ -178,7 +178,7 @@ def test_plot_split_by_mode_and_loa_from_heel_strike(tmp_path, capsys):
     from movexd.tools.log import detect_cycles  # noqa: F401 (kept API)
     peak_u = 0.1 * max(abs(FourierGait(stride_s=1.1).sample(x / 500).dtheta_l)
                        for x in range(550))
-    for (mode, pct), g in by.items():
+    for (_, pct), g in by.items():
         assert g["peak_abs_mean_l_nm_per_kg"] == pytest.approx(pct / 100 * peak_u, rel=0.03)
         assert g["cycles_l"] >= 4 and g["cycles_r"] >= 4
     assert by[("phi", 35)]["peak_abs_mean_r_nm"] == pytest.approx(0.35 * 80 * peak_u, rel=0.03)
@@ -255,7 +255,7 @@ def test_export_mcap_reads_back_record_for_record(tmp_path, capsys):
     assert counts["/movexd/events"] == len(log.events) == 5
     assert counts["/movexd/faults"] == len(log.faults) == 1
     assert counts.get("/movexd/clock", 0) == len(log.clocks)
-    for topic, (enc, sch) in schemas.items():
+    for enc, sch in schemas.values():
         assert enc == "jsonschema" and sch["type"] == "object" and "utc_ns" in sch["properties"]
     cols = log.columns()
     joints = by_topic["/movexd/joints"]

@@ -61,12 +61,12 @@ def test_edges_alternate_on_the_utc_second_and_are_recorded(tmp_path):
     edges = read_log(w.current_file).sync_edges
     assert [e["level"] for e in edges] == [1, 0, 1, 0, 1, 0]
     assert [e["seq"] for e in edges] == list(range(6)) and edges[0]["line"] == "fake:17"
-    for e, (level, at) in zip(edges, line.sets, strict=True):
+    for e, (_, at) in zip(edges, line.sets, strict=True):
         assert abs(e["time_ns"] - at) <= 2_000  # within the readings around the set
         assert e["utc_ns"] - e["time_ns"] == clocks.offset
         # on the UTC grid: each edge within microseconds after a whole second
         assert 0 <= e["utc_ns"] % 1_000_000_000 < 20_000
-    gaps = [b["utc_ns"] - a["utc_ns"] for a, b in zip(edges, edges[1:])]
+    gaps = [b["utc_ns"] - a["utc_ns"] for a, b in zip(edges, edges[1:], strict=False)]
     assert all(abs(g - 1_000_000_000) < 20_000 for g in gaps)
 
 

@@ -3,7 +3,6 @@ old files and appended fields, retention by size, last_error after a recovered d
 
 from __future__ import annotations
 
-import errno
 import os
 import threading
 import time

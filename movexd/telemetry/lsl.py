@@ -64,7 +64,7 @@ class LslOutlet:
                  markers: bool = True, source_id: str | None = None, pylsl: Any = None) -> None:
         if pylsl is None:
             try:
-                import pylsl  # noqa: PLC0415 (optional extra)
+                import pylsl as lib  # optional extra
             except ImportError as e:
                 raise LslUnavailable("lsl.enabled needs pylsl, which is not installed "
                                      "(pip install 'movexd[lsl]')") from e
@@ -73,6 +73,7 @@ class LslOutlet:
                     "pylsl is installed but cannot load liblsl (on the Pi, pip's pylsl "
                     "brings none: install liblsl, or set PYLSL_LIB to its path; see "
                     f"docs/operating.md): {str(e).splitlines()[0]}") from e
+            pylsl = lib
         self._lsl = pylsl
         self.fields = tuple(fields)
         self._cols = [i for i, f in enumerate(self.fields) if f != "time_ns"]

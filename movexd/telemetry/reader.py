@@ -159,7 +159,7 @@ def read_logs(paths: Sequence[str | os.PathLike[str]]) -> TelemetryLog:
                     order = [pos.get(f, -1) for f in union]
                     remap = None if order == list(range(len(fields))) else order
                 else:
-                    sinks.get(kind, log.markers).append(item)
+                    sinks.get(str(kind), log.markers).append(item)
         if state.get("error"):
             log.errors.append(f"{path}: {state['error']}")
         log.truncated_bytes += state["size"] - state["offset"] if not state.get("error") else 0

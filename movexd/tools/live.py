@@ -39,7 +39,7 @@ class LiveView:
                  max_samples: int = 500, foxglove: Any = None) -> None:
         if foxglove is None:
             try:
-                import foxglove  # noqa: PLC0415 (optional extra)
+                import foxglove  # optional extra
             except ImportError:
                 raise SystemExit("movex-live needs foxglove-sdk, which is not installed "
                                  "(pip install 'movexd[live]')") from None
@@ -50,7 +50,7 @@ class LiveView:
         self.port = self.server.port
         self._fields: tuple[str, ...] | None = None
         self._channels: dict[str, Any] = {}
-        self._build = None
+        self._build: Any = None
         self._since = 0
         self._faults_seen: set[tuple[str, int]] = set()
         self._next_faults = 0.0

@@ -225,8 +225,14 @@ def _export(log: TelemetryLog, args: argparse.Namespace) -> int:
 
 
 def _plot(log: TelemetryLog, args: argparse.Namespace) -> int:
-    from movexd.tools.logplot import Selection, SelectionError, parse_loa, parse_modes, \
-        parse_when, plot
+    from movexd.tools.logplot import (
+        Selection,
+        SelectionError,
+        parse_loa,
+        parse_modes,
+        parse_when,
+        plot,
+    )
     try:
         sel = Selection(
             start_ns=None if args.start is None else parse_when(args.start, log, "--start"),

@@ -110,7 +110,7 @@ def _event_mass(e: dict[str, Any]) -> float | None:
     else:
         return None
     try:
-        kg = float(v)
+        kg = float(v)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         return None
     return kg if math.isfinite(kg) and kg > 0 else None
@@ -283,7 +283,7 @@ def plot(log: TelemetryLog, out_path: str, sel: Selection | None = None) -> dict
 
     mass = body_mass_kg(log, t_ns)
     grid = np.linspace(0, 100, 101)
-    info_groups = []
+    info_groups: list[dict[str, Any]] = []
     for row, ((mode, pct), sides) in enumerate(shown, start=3):
         axn = fig.add_subplot(gs[row, 0])
         axk = fig.add_subplot(gs[row, 1], sharex=axn)
