@@ -11,6 +11,7 @@ import tempfile
 import time
 
 import pytest
+import structlog
 
 pytest.importorskip("foxglove", reason="foxglove-sdk (the live extra) is not installed")
 ws_client = pytest.importorskip("websockets.sync.client",
@@ -32,6 +33,7 @@ def _start_live(sock: str) -> tuple[subprocess.Popen[str], int]:
 
 
 def test_a_websocket_client_sees_the_channels_and_samples():
+    structlog.reset_defaults()  # an earlier test may have left logs going to a closed stream
     d = tempfile.mkdtemp(prefix="movex-live-")
     sock = os.path.join(d, "control.sock")
     with serve_in_thread(sock, FakeDaemon().handle, mode=0o600):

@@ -10,6 +10,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import structlog
 from structlog.testing import capture_logs
 
 from movexd.telemetry.reader import read_log, read_logs
@@ -277,6 +278,7 @@ def test_retention_removes_oldest_first_never_the_current_file_and_logs(tmp_path
     for k, stamp in enumerate(("20260101T000000", "20260102T000000", "20260103T000000")):
         (tmp_path / f"movexd-{stamp}-{k:04d}.msgpack").write_bytes(b"\0" * 40_000)
     (tmp_path / "notes.txt").write_bytes(b"\0" * 100_000)  # not ours: never touched
+    structlog.reset_defaults()  # an earlier test may have left the level at warning
     with capture_logs() as logs:
         w = TelemetryWriter(tmp_path, {}, max_total_bytes=90_000).start()
         w.close()
