@@ -51,9 +51,8 @@ class ClockPairs:
         m0, m1, o0, o1 = m[j], m[j + 1], o[j], o[j + 1]
         frac = np.clip((t - m0).astype(float) / (m1 - m0).astype(float), 0.0, 1.0)
         off = o0 + np.rint((o1 - o0).astype(float) * frac).astype(np.int64)
-        held = self.step[j + 1] & (t < m1)
-        off = np.where(held, o0, off)
-        off = np.where(self.step[j + 1] & (t >= m1), o1, off)
+        # across a step segment: no interpolation, the offset changes at the step pair
+        off = np.where(self.step[j + 1], np.where(t < m1, o0, o1), off)
         return t + off
 
 
