@@ -37,6 +37,7 @@ PROGRAMS: dict[str, tuple[str, str]] = {
     "movex-mip": ("movexd.tools.mip", "build_parser"),
     "movex-fit": ("movexd.tools.fit.cli", "_parser"),
     "movex-log": ("movexd.tools.log", "_parser"),
+    "movex-live": ("movexd.tools.live", "build_parser"),
 }
 
 

@@ -116,7 +116,9 @@ def test_completions_for_every_command(staged):
     bashdir = d / "opt/movex/share/bash-completion/completions"
     names = subprocess.run([sys.executable, "-m", "movexd.completion", "commands"],
                            capture_output=True, text=True, check=True).stdout.split()
-    assert len(names) == 6
+    from movexd.programs import PROGRAMS
+
+    assert names == list(PROGRAMS)  # every console script, movex-live included
     for name in names:  # bash-completion looks a command's file up by its name
         assert (bashdir / name).resolve() == (bashdir / "movexctl").resolve(), name
     r = subprocess.run(["bash", "-n", str(bashdir / "movexctl")], capture_output=True, text=True)

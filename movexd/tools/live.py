@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from movexd.control.client import ControlClient, ControlError, Unreachable, default_socket
+from movexd.programs import add_version
 from movexd.telemetry.record import FIELDS
 from movexd.telemetry.writer import read_clock_pair
 from movexd.tools.topics import FAULTS, SIDE_SCHEMAS, tick_message_builder, tick_schemas
@@ -124,8 +125,9 @@ class LiveView:
         self.client.close()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="movex-live", description=__doc__.split("\n\n")[0])
+    add_version(p)
     p.add_argument("--socket", default=None, help="the daemon's control socket "
                                                   "(default $MOVEXD_SOCKET or /run/movexd/"
                                                   "control.sock)")
@@ -134,7 +136,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0: any)")
     p.add_argument("--rate", type=float, default=10.0,
                    help="socket requests per second, 1..20 (default 10)")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if not 1.0 <= args.rate <= 20.0:
         print(f"movex-live: --rate {args.rate:g}: allowed 1 to 20 requests a second "
               "(the daemon serves at most 20 in all)", file=sys.stderr)
