@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from .imu.attitude import (
     rotation_angle,
     transpose,
 )
-from .safeio import CALIBRATION_JSON, FileRefused, brief, load_json, write_atomic
+from .safeio import CALIBRATION_JSON, FileRefused, brief, load_json, read_bounded, write_atomic
 
 # The largest encoder zero (rad; ±20°): a standing posture beyond it is not upright. The one
 # home of the limit for `calibrate` and for the stored file.
@@ -120,15 +121,68 @@ def load_calibration(path: Path, configured: MountingCalibration) -> tuple[Calib
     return cal, f"loaded {path}"
 
 
-def save_calibration(path: Path, cal: Calibration) -> str:
-    """Write the calibration file at once; what ``calibrate`` reports as ``saved``.
+HISTORY_MAX_BYTES = 1 << 20  # then the history moves to <name>.1 and starts again
+
+
+def history_path(path: Path) -> Path:
+    """Where every calibration ever saved at ``path`` is kept, one JSON object a line."""
+    return path.with_name(path.name + ".history.jsonl")
+
+
+def save_calibration(path: Path, cal: Calibration, *, utc_ns: int | None = None) -> str:
+    """Write the calibration file at once, and append it to its history; what ``calibrate``
+    reports as ``saved``.
 
     The path when written, else "not saved (why); applies until restart": a symbolic link at
-    the path is refused (safeio.write_atomic), and a failure never leaves a partial file.
+    the path is refused (safeio.write_atomic), and a failure never leaves a partial file. The
+    history (:func:`history_path`) gets the same record with its UTC time; it is appended
+    without following links and rotated once at ``HISTORY_MAX_BYTES``. A failing history never
+    fails the calibration: the result says so.
     """
+    doc = cal.to_json()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(path, json.dumps(cal.to_json(), indent=1).encode(), mode=0o640)
+        write_atomic(path, json.dumps(doc, indent=1).encode(), mode=0o640)
     except OSError as e:
         return f"not saved ({e}); applies until restart"
+    try:
+        _append_history(history_path(path),
+                        {"utc_ns": time.time_ns() if utc_ns is None else utc_ns, **doc})
+    except OSError as e:
+        return f"{path} (its history not kept: {e})"
     return str(path)
+
+
+def _append_history(hist: Path, record: dict[str, Any]) -> None:
+    line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
+    try:
+        if os.lstat(hist).st_size + len(line) > HISTORY_MAX_BYTES:
+            os.replace(hist, hist.with_name(hist.name + ".1"))
+    except FileNotFoundError:
+        pass
+    fd = os.open(hist, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC,
+                 0o640)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_history(path: Path) -> list[dict[str, Any]]:
+    """The calibrations saved at ``path``, oldest first (the rotated part included)."""
+    out: list[dict[str, Any]] = []
+    hist = history_path(path)
+    for f in (hist.with_name(hist.name + ".1"), hist):
+        try:
+            text = read_bounded(f, 2 * HISTORY_MAX_BYTES).decode("utf-8", "replace")
+        except (OSError, FileRefused):
+            continue
+        for ln in text.splitlines():
+            try:
+                rec = json.loads(ln)
+            except ValueError:
+                continue  # a line cut by a power loss
+            if isinstance(rec, dict):
+                out.append(rec)
+    return out

@@ -160,6 +160,17 @@ def build_parser() -> argparse.ArgumentParser:
     command("faults", "list active and earlier faults")
     command("calibrate", "standing calibration: the wearer must stand still")
 
+    mk = command("mark", "add a trial label to the operator record (telemetry and log)")
+    mk.add_argument("text", nargs="+", metavar="TEXT", help="the label (words are joined)")
+    sj = command("subject", "record who wears the device (and set the body mass with --mass)")
+    sj.add_argument("id", metavar="ID", help="the subject's study id, e.g. S07")
+    sj.add_argument("--mass", type=_number("mass", MASS_MIN_KG, MASS_MAX_KG, "kg"),
+                    default=None, metavar="KG", help=f"body mass, {MASS_MIN_KG:g}.."
+                                                    f"{MASS_MAX_KG:g} kg (only while not "
+                                                    "assisting)")
+    command("reload", "read the controller files again and cross-fade to them (refused, "
+                      "with the reason, if they are invalid)")
+
     tt = command("test-torque", "nobody wearing it: a small, short torque on one hip, to check "
                                 "direction and side")
     tt.add_argument("joint", choices=JOINTS, metavar="JOINT", help="left or right")
@@ -207,6 +218,10 @@ def _call_args(args: argparse.Namespace) -> dict[str, Any]:
         return {"kg": args.kg}
     if cmd == "test-torque":
         return {"joint": args.joint, "torque_nm": args.torque_nm, "seconds": args.seconds}
+    if cmd == "mark":
+        return {"text": " ".join(args.text)}
+    if cmd == "subject":
+        return {"id": args.id, **({} if args.mass is None else {"mass_kg": args.mass})}
     return {}
 
 

@@ -190,6 +190,7 @@ class Daemon:
         self._link_errs: deque[tuple[int, int]] = deque()  # (t_ns, corrupted frames so far)
         self._mcu_cleared_ns = 0  # receive time of the MCU's last CLEAR reply
         self._cal_window: _CalSamples | None = None  # a standing calibration collecting
+        self.subject_id: str | None = None  # `movexctl subject`: who wears it (status, record)
 
     # ------------------------------------------------------------------ requests to the tick
     def post(self, fn: Callable[[], Any]) -> concurrent.futures.Future[Any]:
@@ -232,6 +233,10 @@ class Daemon:
             self.fault_log.append(rec)
             if self.log is not None:
                 self.log.error("fault", **rec)
+            if self.telemetry is not None:  # a bounded append; written by the writer's thread
+                self.telemetry.fault(f.kind.value, f.detail, time_ns=f.t_ns,
+                                     values={k: rec[k] for k in ("theta_l", "theta_r", "phi",
+                                                                 "tau_l", "tau_r")})
 
     def on_overrun_fault(self, consecutive: int) -> None:
         # called from the scheduler inside the tick thread
@@ -440,7 +445,7 @@ class Daemon:
         rec = (now, self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r, self.phi,
                self.dphi, self.u_l, self.u_r, tau_l, tau_r, self.tau_meas_l, self.tau_meas_r,
                s.target_mode.value, s.loa, flags,
-               self.scheduler.overruns if self.scheduler is not None else 0)
+               self.scheduler.overruns if self.scheduler is not None else 0, s.body_mass_kg)
         self.recent.append(rec)
         if self.telemetry is not None:
             self.telemetry.record(rec)
@@ -637,6 +642,7 @@ class Daemon:
             "loa_target_percent": round(s.loa_target * 100, 3),
             "loa_max_percent": round(s.limits.loa_max * 100, 3),
             "mass_kg": s.body_mass_kg,
+            "subject": self.subject_id,
             "controller": {"wop": str(getattr(spec_w, "path", "")),
                            "phi": str(getattr(spec_p, "path", "")),
                            "wop_provenance": _provenance(spec_w),

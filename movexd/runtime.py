@@ -27,7 +27,7 @@ from .calibration import load_calibration
 from .config import Config
 from .control import ControlServer
 from .control import Refused as ControlRefused
-from .control.server import socket_in_use
+from .control.server import current_peer, socket_in_use
 from .controller import ControllerFileError, ControllerSpec, load_controller
 from .daemon import BenchRecorder, Daemon
 from .imu import ImuError, MountingCalibration
@@ -35,7 +35,7 @@ from .instance import DeviceLocks, InstanceLocked, device_key, lock_dir
 from .logging import configure as configure_logging
 from .logging import get_logger
 from .loop import ThreadTickSource, apply_realtime, helper_fifo
-from .safety import FaultKind
+from .safety import FaultKind, Mode
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
 from .signals import install_loop_handlers
@@ -43,6 +43,8 @@ from .signals import name as signal_name
 from .units import shown
 
 TELEMETRY_MIN_INTERVAL_S = 0.05  # `telemetry` requests: 20 a second in all (monitor: 4)
+# requests that change nothing: not operator events (movex-live alone asks 10 times a second)
+READ_ONLY_OPS = frozenset({"status", "faults", "telemetry"})
 
 IMU_INJECTIONS = ("imu-stop", "imu-resume", "imu-nan", "imu-invalid", "imu-corrupt",
                   "imu-mute", "imu-unmute", "imu-freeze", "imu-unfreeze", "imu-flip",
@@ -175,6 +177,7 @@ class Runtime:
         self.exit_code = 0
         self.grant: Any = None
         self.locks: DeviceLocks | None = None
+        self.sync_pulse: Any = None
         self._ready_sent = False
         self._mcu_answered = False
         self._not_ready_logged = False
@@ -185,7 +188,7 @@ class Runtime:
     # ------------------------------------------------------------------ build
     @classmethod
     def build(cls, cfg: Config, args: argparse.Namespace) -> Runtime:
-        configure_logging(cfg.log.level)
+        configure_logging(cfg.log.level, fmt=cfg.log.format)
         rt = cls(cfg, args)
         specs = _load_controllers(cfg)
         try:
@@ -386,16 +389,39 @@ class Runtime:
                       "version": list(ident.fw_version), "protocol": list(ident.proto_version),
                       "reset_cause": ident.reset_cause.name},
                   "sim": bool(self.args.sim)}
+        taps = []
+        if cfg.lsl.enabled:  # on the writer's thread, never in the tick
+            from .telemetry.lsl import LslOutlet, LslUnavailable
+
+            try:
+                taps.append(LslOutlet(cfg.lsl.stream_name, rate_hz=cfg.loop.rate_hz,
+                                      markers=cfg.lsl.markers))
+            except LslUnavailable as e:
+                self.log.error("lsl_unavailable", error=str(e),
+                               effect="no LSL stream; control and recording go on")
+        cap = cfg.telemetry.max_total_mb
         try:
             w = TelemetryWriter(cfg.telemetry.dir, header,
                                 max_file_bytes=int(cfg.telemetry.rotate_mb * 1024 * 1024),
-                                buffer_records=cfg.telemetry.buffer_records).start()
-            self.log.info("telemetry", dir=str(cfg.telemetry.dir))
-            return w
+                                max_total_bytes=None if cap is None else int(cap * 1024 * 1024),
+                                buffer_records=cfg.telemetry.buffer_records, taps=taps).start()
+            self.log.info("telemetry", dir=str(cfg.telemetry.dir), lsl=bool(taps))
         except OSError as e:
             self.log.error("telemetry_unavailable", dir=str(cfg.telemetry.dir), error=str(e),
                            effect="control runs; nothing is recorded")
             return None
+        sp = cfg.sync_pulse
+        if sp.enabled:
+            from .sync_pulse import GpiodLine, SyncPulse, SyncPulseUnavailable
+
+            try:
+                self.sync_pulse = SyncPulse(GpiodLine(sp.chip, sp.line, active_low=sp.active_low),
+                                            w.sync_edge, interval_s=sp.interval_s,
+                                            line_name=f"{sp.chip}:{sp.line}").start()
+            except SyncPulseUnavailable as e:
+                self.log.error("sync_pulse_unavailable", error=str(e),
+                               effect="no sync pulse; control and recording go on")
+        return w
 
     # ------------------------------------------------------------------ serve
     async def serve(self) -> int:
@@ -606,6 +632,9 @@ class Runtime:
             except (ImuError, OSError):
                 pass
             self.imu_session = None
+        if self.sync_pulse is not None:
+            self.sync_pulse.stop()
+            self.sync_pulse = None
         if self.telemetry is not None:
             self.telemetry.close()
         if self.sim is not None:
@@ -617,6 +646,32 @@ class Runtime:
 
     # ------------------------------------------------------------------ control requests
     async def handle(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        """One control request; every one but the read-only ops becomes an operator event
+        (telemetry and log): who asked, what, and what came of it."""
+        if op in READ_ONLY_OPS:
+            return await self._dispatch(op, args)
+        peer = current_peer.get()
+        try:
+            result = await self._dispatch(op, args)
+        except ControlRefused as e:
+            self._event(op, args, peer, "refused", e.reason)
+            raise
+        except Exception as e:
+            self._event(op, args, peer, "error", f"{type(e).__name__}: {e}")
+            raise
+        self._event(op, args, peer, "ok", str(result.get("message", "")))
+        return result
+
+    def _event(self, op: str, args: dict[str, Any], peer: Any, result: str,
+               message: str) -> None:
+        uid = None if peer is None else peer.uid
+        pid = None if peer is None else peer.pid
+        if self.telemetry is not None:
+            self.telemetry.event(op, uid=uid, args=dict(args), result=result, message=message)
+        log = self.log.info if result == "ok" else self.log.warning
+        log("command", op=op, args=args, uid=uid, pid=pid, result=result, message=message)
+
+    async def _dispatch(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
         d = self.daemon
         assert d is not None
         s = d.safety
@@ -624,10 +679,34 @@ class Runtime:
             if op == "status":
                 return d.status()
             if op == "mode":
-                await d.set_mode(args["mode"])
+                want = Mode(args["mode"])
+                await d.set_mode(want)
+                # judged after the tick that applied it: a fault found in that same tick (the
+                # IMU gone stale as PHI fades in, say) leaves the mode off, and that is a refusal
+                await d.run_in_tick(lambda: None)
+                if s.target_mode is not want and want is not Mode.OFF:
+                    f = s.fault
+                    raise ControlRefused(
+                        f"mode {want.value} did not take effect: "
+                        + (f"faulted ({f.kind.value}: {f.detail}); `movexctl clear` first"
+                           if f is not None else f"the daemon is in mode {s.target_mode.value}"))
                 return {"mode": s.target_mode.value,
                         "message": f"mode {s.target_mode.value}"
                         + (" (cross-fading)" if s.crossfading else "")}
+            if op == "mark":
+                text = str(args["text"])
+                return {"mark": text, "message": f"marked: {text}"}
+            if op == "subject":
+                sid = str(args["id"])
+                raw_kg = args.get("mass_kg")
+                kg = None if raw_kg is None else float(raw_kg) + 0.0
+                if kg is not None:
+                    new_kg = kg
+                    await d.run_in_tick(lambda: s.set_body_mass(new_kg))
+                d.subject_id = sid
+                return {"subject": sid, "mass_kg": s.body_mass_kg,
+                        "message": f"subject {sid}" + (f", body mass {shown(kg, 'kg')}"
+                                                       if kg is not None else "")}
             if op == "arm":
                 await d.arm()
                 return {"mode": s.target_mode.value, "message": "armed (mode zero)"}

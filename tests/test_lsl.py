@@ -39,7 +39,7 @@ def test_inlet_receives_records_on_their_utc_within_2_ms(tmp_path):
     while time.monotonic() < end:
         s = np.sin(n * 0.01)
         w.record((time.monotonic_ns(), s, -s, 0.1, -0.1, 0.3, 0.01, 0.2, -0.2, 5 * s, -5 * s,
-                  None, None, "phi", 0.35, 8, 0))
+                  None, None, "phi", 0.35, 8, 0, 75.0))
         if n == 100:
             w.event("mark", uid=1000, args={"text": "trial 1"})
         n += 1
@@ -108,3 +108,42 @@ def test_pylsl_without_liblsl_a_clear_error(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", fake)
     with pytest.raises(LslUnavailable, match="cannot load liblsl.*PYLSL_LIB"):
         LslOutlet("x", rate_hz=500)
+
+
+def test_the_daemon_streams_its_ticks_to_an_lsl_inlet(tmp_path):
+    """`lsl.enabled: true` on the real daemon: every tick reaches the inlet, on its UTC."""
+    from tests.realdaemon import RealDaemon, write_config
+
+    name = f"movexd-daemon-{os.getpid()}"
+    work = tmp_path / "d"
+    work.mkdir()
+    cfg = write_config(work / "movexd.yaml", work, lsl={"enabled": True, "stream_name": name,
+                                                        "markers": True})
+    d = RealDaemon(work, "--sim-still", "--telemetry-dir", str(tmp_path / "tel"), config=cfg)
+    try:
+        d.start()
+        d.wait_ready()
+        inlet = _inlet(name)
+        samples, stamps = [], []
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            chunk, ts = inlet.pull_chunk(timeout=0.2, max_samples=4096)
+            samples += chunk
+            stamps += ts
+        correction = inlet.time_correction(timeout=5.0)
+        assert d.stop() == 0
+    finally:
+        d.cleanup()
+    from movexd.telemetry.reader import read_logs
+
+    log = read_logs(sorted((tmp_path / "tel").glob("*.msgpack")))
+    cols = log.columns()
+    t = np.array(stamps) * 1e9
+    # the inlet's samples are ticks of the file, stamped with their tick times
+    assert len(samples) > 500
+    assert np.isin(t.round().astype(np.int64), cols["time_ns"].astype(np.int64)).all()
+    mono, utc, _ = read_clock_pair()
+    inlet_utc = (np.array(stamps) + correction) * 1e9 + (utc - mono)
+    err = np.abs(inlet_utc - log.utc_ns(t))
+    print(f"\nLSL from the daemon: {len(samples)} samples, UTC error max {err.max() / 1e3:.1f} µs")
+    assert err.max() < 2e6

@@ -173,7 +173,7 @@ def test_fields_appended_by_a_newer_daemon_and_a_mixed_series(tmp_path):
         w.record(rec(i))
     w.close()
     import movexd.telemetry.writer as wmod
-    more = FIELDS + ("body_mass_kg", "future_text")
+    more = FIELDS + ("future_mass_kg", "future_text")
     orig = wmod.FIELDS
     wmod.FIELDS = more  # what a newer daemon writes
     try:
@@ -186,7 +186,7 @@ def test_fields_appended_by_a_newer_daemon_and_a_mixed_series(tmp_path):
     log = read_logs(files(old) + files(new))
     assert log.fields == more and len(log.records) == 20
     c = log.columns()
-    assert np.isnan(c["body_mass_kg"][:10]).all() and (c["body_mass_kg"][10:] == 72.5).all()
+    assert np.isnan(c["future_mass_kg"][:10]).all() and (c["future_mass_kg"][10:] == 72.5).all()
     assert list(c["future_text"][10:]) == ["x"] * 10  # not a number: kept as it is
     # and a reader of the new file alone
     assert read_log(files(new)[0]).records[0][len(FIELDS)] == 72.5

@@ -104,6 +104,21 @@ def _since(value: Any) -> int:
     return value
 
 
+MARK_MAX_CHARS = 200
+SUBJECT_ID_MAX_CHARS = 64
+
+
+def _text(name: str, limit: int, example: str) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or not 0 < len(value.strip()) <= limit \
+                or not value.isprintable():
+            raise SchemaError("invalid_argument",
+                              f"{name} must be printable text of 1..{limit} characters, such as "
+                              f"{example!r}")
+        return value.strip()
+    return check
+
+
 def _injection(value: Any) -> str:
     # The daemon checks the kind against its simulators; here only the shape is bounded.
     if not isinstance(value, str) or not 0 < len(value) <= 64 or not value.isprintable():
@@ -134,6 +149,13 @@ OPS: dict[str, dict[str, ArgSpec]] = {
     # configuration says nobody wears the device (docs/operating.md, "Torque direction")
     "test_torque": {"joint": ArgSpec(_choice("joint", JOINTS)), "torque_nm": ArgSpec(_test_torque),
                     "seconds": ArgSpec(_test_seconds)},
+    # the operator record (telemetry and log): a trial label, and who wears the device
+    "mark": {"text": ArgSpec(_text("text", MARK_MAX_CHARS, "trial 3: stairs, LOA 35"))},
+    "subject": {"id": ArgSpec(_text("id", SUBJECT_ID_MAX_CHARS, "S07")),
+                "mass_kg": ArgSpec(_number("mass", MASS_MIN_KG, MASS_MAX_KG, "kg"),
+                                   required=False)},
+    # read the controller files again; swapped in at a cycle boundary with the cross-fade
+    "reload": {},
     # fault injection into the simulators; refused unless the daemon runs with --sim
     "sim_inject": {"kind": ArgSpec(_injection)},
 }

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import grp
 import inspect
 import os
@@ -40,10 +41,16 @@ from movexd.control.protocol import (
 from movexd.control.schema import SchemaError, validate_request
 from movexd.logging import get_logger
 
-__all__ = ["ControlServer", "Handler", "PeerCredentials", "resolve_group", "peer_groups",
-           "socket_in_use"]
+__all__ = ["ControlServer", "Handler", "PeerCredentials", "current_peer", "resolve_group",
+           "peer_groups", "socket_in_use"]
 
 _UCRED = struct.Struct("3i")  # struct ucred {pid_t pid; uid_t uid; gid_t gid;}
+
+
+# The peer of the request being handled (set per connection; a handler reads it to record
+# who asked: ``current_peer.get()``).
+current_peer: contextvars.ContextVar[PeerCredentials | None] = contextvars.ContextVar(
+    "movexd_control_peer", default=None)
 
 
 def is_stop(op: str, args: Mapping[str, Any]) -> bool:
@@ -302,6 +309,7 @@ class ControlServer:
     async def _session(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         sock = writer.get_extra_info("socket")
         cred = PeerCredentials.of(sock)
+        current_peer.set(cred)
         if not self._allowed(cred):
             self.stats["refused_peers"] += 1
             self._log.warning("control_peer_refused", pid=cred.pid, uid=cred.uid, gid=cred.gid,

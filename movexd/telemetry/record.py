@@ -44,6 +44,7 @@ FIELDS: tuple[str, ...] = (
     "loa",                     # level of assistance actually applied, fraction 0..1
     "flags",                   # bit field of safety/sensor flags (daemon-defined)
     "overruns",                # loop overruns so far
+    "body_mass_kg",            # the body mass torque is scaled by, kg
 )
 INDEX = {name: i for i, name in enumerate(FIELDS)}
 
