@@ -140,6 +140,16 @@ class LimitsConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PassivityConfig:
+    # The energy tank per hip (movexd/passivity.py): the most energy, in J, the parts of the
+    # command without a passivity proof (leak terms, saturation, slew, gain changes) may deliver
+    # beyond what they take back. Full at arming; refilled only by energy taken out of the wearer.
+    tank_capacity_j: float = 20.0
+    fade_start: float = 0.5  # fraction (file: fade_start_percent): the leak share fades below
+    reserve: float = 0.1  # fraction (file: reserve_percent): leak share zero at and below
+
+
+@dataclass(frozen=True, slots=True)
 class RampsConfig:
     loa_rate_per_s: float = 0.20  # fraction per second (file: loa_rate_percent_per_s)
     mode_crossfade_s: float = 1.0
@@ -191,6 +201,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
+    passivity: PassivityConfig = field(default_factory=PassivityConfig)
     ramps: RampsConfig = field(default_factory=RampsConfig)
     subject: SubjectConfig = field(default_factory=SubjectConfig)
     controllers: ControllersConfig = field(default_factory=ControllersConfig)
@@ -332,8 +343,8 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         data = {}
     if not isinstance(data, Mapping):
         raise ConfigError(source, [ConfigIssue("<top level>", data, "a mapping of sections")])
-    sections = ("link", "imu", "loop", "estimation", "limits", "ramps", "subject", "controllers",
-                "control", "telemetry", "log", "calibration")
+    sections = ("link", "imu", "loop", "estimation", "limits", "passivity", "ramps", "subject",
+                "controllers", "control", "telemetry", "log", "calibration")
     r.unknown(data, "", sections)
 
     # link
@@ -430,6 +441,21 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         r.bad("limits.stale_joint_ms", limits.stale_joint_ms,
               f"at least two loop periods ({2 * period_ms:g} ms at {loop.rate_hz} Hz)")
 
+    d = r.section(data, "passivity", "", ("tank_capacity_j", "fade_start_percent",
+                                          "reserve_percent"))
+    dflt = PassivityConfig()
+    passivity = PassivityConfig(
+        tank_capacity_j=r.number(d, "tank_capacity_j", "passivity.", dflt.tank_capacity_j, 0.1,
+                                 1000.0, unit="J per hip"),
+        fade_start=r.number(d, "fade_start_percent", "passivity.", dflt.fade_start * 100, 1.0,
+                            100.0, unit="% of the capacity") / 100,
+        reserve=r.number(d, "reserve_percent", "passivity.", dflt.reserve * 100, 0.0, 99.0,
+                         unit="% of the capacity") / 100,
+    )
+    if passivity.reserve >= passivity.fade_start:
+        r.bad("passivity.reserve_percent", round(passivity.reserve * 100, 6),
+              f"less than passivity.fade_start_percent ({passivity.fade_start * 100:g} %)")
+
     d = r.section(data, "ramps", "", ("loa_rate_percent_per_s", "mode_crossfade_s",
                                       "stop_fade_s"))
     ramps = RampsConfig(
@@ -484,7 +510,7 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     if r.errors:
         raise ConfigError(source, r.errors)
     return Config(link=link, imu=imu, loop=loop, estimation=estimation, limits=limits,
-                  ramps=ramps, subject=subject, controllers=controllers, control=control,
+                  passivity=passivity, ramps=ramps, subject=subject, controllers=controllers, control=control,
                   telemetry=telemetry, log=log, calibration=calibration,
                   source=Path(source) if source != "<config>" else None)
 

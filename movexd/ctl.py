@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
 # -- rendering --------------------------------------------------------------------------
 
 _STATUS_ORDER = ["mode", "armed", "loa_percent", "mass_kg", "controller", "loop", "sensors",
-                 "theta_l", "theta_r", "phi", "tau_l", "tau_r", "faults", "telemetry", "versions"]
+                 "theta_l", "theta_r", "phi", "tau_l", "tau_r", "passivity", "faults", "telemetry",
+                 "versions"]
 
 
 def _fmt(value: Any) -> str:
@@ -149,7 +150,8 @@ def render_faults(result: dict[str, Any]) -> str:
 
 _BLOCKS = " ▁▂▃▄▅▆▇█"
 _TRACES = (("theta_l", "θl", "rad"), ("theta_r", "θr", "rad"), ("phi", "φ", "rad"),
-           ("tau_cmd_l", "τl", "N·m"), ("tau_cmd_r", "τr", "N·m"))
+           ("tau_cmd_l", "τl", "N·m"), ("tau_cmd_r", "τr", "N·m"),
+           ("tank_l_j", "El", "J"), ("tank_r_j", "Er", "J"))
 
 
 def sparkline(values: Sequence[float], width: int) -> tuple[str, float, float]:
@@ -173,6 +175,10 @@ def render_monitor(data: dict[str, Any], status: dict[str, Any] | None, width: i
     if status:
         head += (f"  mode={status.get('mode', '?')} armed={status.get('armed', '?')}"
                  f" loa={_fmt(status.get('loa_percent', '?'))}%")
+        tank = status.get("passivity")
+        if isinstance(tank, dict):
+            head += (f"  tank={_fmt(tank.get('tank_j', '?'))} of "
+                     f"{_fmt(tank.get('capacity_j', '?'))} J fade={_fmt(tank.get('fade', '?'))}")
     lines = [head, f"{len(samples)} samples"]
     for key, label, unit in _TRACES:
         series = cols.get(key, [])

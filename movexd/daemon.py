@@ -42,6 +42,7 @@ from .estimation import LowPassDifferentiator
 from .imu import CalibrationError, ImuReader, ImuSample, MountingCalibration, phi_and_rate
 from .loop import DeadlineScheduler, Tick
 from .safety import (
+    NO_OUTPUT,
     FaultKind,
     Mode,
     Refused,
@@ -144,7 +145,8 @@ class Daemon:
         self.clock = clock
         self.bench = bench
         self.safety = SafetyLayer(cfg.limits, cfg.ramps, cfg.subject.body_mass_kg,
-                                  imu_available=imu_reader is not None, loa=cfg.subject.loa)
+                                  imu_available=imu_reader is not None, loa=cfg.subject.loa,
+                                  passivity=cfg.passivity)
         self.period_ns = cfg.loop.period_ns
         self.period_s = self.period_ns / 1e9
         ms = self.period_ns / 1e6
@@ -221,12 +223,15 @@ class Daemon:
         first = self.safety.fault is None
         f = self.safety.trip(kind, detail, now_ns)
         if first:
-            rec = {"kind": f.kind.value, "detail": f.detail, "t_ns": f.t_ns,
-                   "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": self.phi,
-                   "tau_l": self.tau_l, "tau_r": self.tau_r}
-            self.fault_log.append(rec)
-            if self.log is not None:
-                self.log.error("fault", **rec)
+            self._record_fault(f)
+
+    def _record_fault(self, f: Any) -> None:
+        rec = {"kind": f.kind.value, "detail": f.detail, "t_ns": f.t_ns,
+               "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": self.phi,
+               "tau_l": self.tau_l, "tau_r": self.tau_r}
+        self.fault_log.append(rec)
+        if self.log is not None:
+            self.log.error("fault", **rec)
 
     def on_overrun_fault(self, consecutive: int) -> None:
         # called from the scheduler inside the tick thread
@@ -375,16 +380,19 @@ class Daemon:
                         self.trip(bad[0], bad[1], now)
 
         # --- controllers and the safety layer (the one place limits are applied)
-        uwl = uwr = upl = upr = 0.0
+        ow = op = NO_OUTPUT  # (u_l, u_r, leak_l, leak_r, diss_l, diss_r, storage)
+        tl, tr, wl, wr = self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r
         if s.fault is None:
-            tl, tr, wl, wr = self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r
             if s.needs(Mode.WOP):
-                uwl, uwr = self.wop(tl, tr, wl, wr, 0.0, 0.0)
+                ow = self.wop(tl, tr, wl, wr, 0.0, 0.0)
             if s.needs(Mode.PHI):
-                upl, upr = self.phi_ctrl(tl, tr, wl, wr, self.phi, self.dphi)
-        tau_l, tau_r = s.step(dt, uwl, uwr, upl, upr)
-        self.u_l = s.w_wop * uwl + s.w_phi * upl
-        self.u_r = s.w_wop * uwr + s.w_phi * upr
+                op = self.phi_ctrl(tl, tr, wl, wr, self.phi, self.dphi)
+        was_ok = s.fault is None
+        tau_l, tau_r = s.step(dt, ow, op, wl, wr)
+        if was_ok and s.fault is not None:  # step() latched it: a NaN output, passivity
+            self._record_fault(s.fault)
+        self.u_l = s.w_wop * ow[0] + s.w_phi * op[0]
+        self.u_r = s.w_wop * ow[1] + s.w_phi * op[1]
 
         # --- the command
         if self.mcu_armed and not s.armed:
@@ -411,7 +419,8 @@ class Daemon:
         rec = (now, self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r, self.phi,
                self.dphi, self.u_l, self.u_r, tau_l, tau_r, self.tau_meas_l, self.tau_meas_r,
                s.target_mode.value, s.loa, flags,
-               self.scheduler.overruns if self.scheduler is not None else 0)
+               self.scheduler.overruns if self.scheduler is not None else 0,
+               s.tank.level_l, s.tank.level_r, s.tank.fade_l, s.tank.fade_r)
         self.recent.append(rec)
         if self.telemetry is not None:
             self.telemetry.record(rec)
@@ -594,6 +603,7 @@ class Daemon:
                         "imu_error": self.imu_error},
             "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": _num(self.phi),
             "tau_l": self.tau_l, "tau_r": self.tau_r,
+            "passivity": s.tank.status(),
             "faults": {"active": None if f is None else {"kind": f.kind.value,
                                                          "detail": f.detail},
                        "past": len(s.history)},

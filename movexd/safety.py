@@ -2,13 +2,16 @@
 
 Pipeline per tick (all pure arithmetic, no I/O, no allocation beyond a tuple):
 
-    u_mode (N·m/kg, per active mode)
+    u_mode (N·m/kg, per active mode: the evaluator's output with its split by passivity class)
       -> mode cross-fade: u = Σ w_mode · u_mode           (weights move linearly, sum ≤ 1)
+      -> leak share × fade_i                              (energy tank per hip, passivity.py)
       -> τ_raw = LOA_ramped · body_mass · u
       -> NaN/inf anywhere -> NAN fault (zero, latched)
       -> vector saturation to torque_limit_nm             (one factor for both hips)
       -> vector slew limit                                (one factor for both hips' change)
       -> final per-joint clamp                            (belt and braces against rounding)
+      -> energy tanks: book what the command delivers beyond its passive part; a tick that
+         would overdraw a tank is a PASSIVITY fault and is not sent
 
 Slew limiting scales the *change* (τ_req − τ_prev) of both hips by one factor so that neither
 hip moves by more than slew·dt. The command therefore walks along the straight line from the
@@ -31,13 +34,18 @@ from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 
-from .config import ACTUATOR_TORQUE_RATING_NM, LimitsConfig, RampsConfig
+from .config import ACTUATOR_TORQUE_RATING_NM, LimitsConfig, PassivityConfig, RampsConfig
+from .passivity import EnergyTank
 
 _isfinite = math.isfinite
 
 # Ramps and slew use at most this much elapsed time per tick, so a long stall of the process
 # cannot complete a ramp or a slew in one step.
 MAX_STEP_DT_S = 0.05
+
+# A controller's output for a mode that is not evaluated this tick (the evaluator's layout:
+# u_l, u_r, leak_l, leak_r, diss_l, diss_r, storage; see movexd/controller/compile.py).
+NO_OUTPUT = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 class Mode(StrEnum):
@@ -59,6 +67,7 @@ class FaultKind(StrEnum):
     OVERRUN = "overrun"          # N consecutive loop overruns
     LINK = "link"                # link lost or corrupted frames beyond tolerance
     INTERNAL = "internal"        # a bug caught at run time
+    PASSIVITY = "passivity"      # an energy tank is empty and the command still injects
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,7 +190,8 @@ class SafetyLayer:
     """
 
     def __init__(self, limits: LimitsConfig, ramps: RampsConfig, body_mass_kg: float, *,
-                 imu_available: bool = True, loa: float = 0.0, history: int = 64) -> None:
+                 imu_available: bool = True, loa: float = 0.0, history: int = 64,
+                 passivity: PassivityConfig | None = None) -> None:
         lim = limits.torque_limit_nm
         if not (_isfinite(lim) and 0.0 <= lim):
             raise ValueError(f"torque_limit_nm must be a finite number ≥ 0, got {lim!r}")
@@ -210,6 +220,10 @@ class SafetyLayer:
         self.slewed = False    # the slew limit bit on the last tick
         self.fault: Fault | None = None
         self.history: deque[Fault] = deque(maxlen=history)
+        pc = passivity or PassivityConfig()
+        self.tank = EnergyTank(pc.tank_capacity_j, pc.fade_start, pc.reserve)
+        self._g_wop = 0.0  # gains (LOA · mass · weight) of the last tick, for the tank
+        self._g_phi = 0.0
         if loa:
             self.request_loa(loa)
 
@@ -251,9 +265,17 @@ class SafetyLayer:
         self.target_mode = mode
 
     def arm(self) -> None:
-        """off -> zero (armed, no torque); a no-op when already armed."""
+        """off -> zero (armed, no torque), with full energy tanks; a no-op when armed."""
         if self.target_mode is Mode.OFF:
             self.request_mode(Mode.ZERO)
+            if not self.armed_output:
+                self.tank.reset()
+
+    @property
+    def armed_output(self) -> bool:
+        """Some torque is still being commanded (a fade to zero in progress)."""
+        return (self.w_wop > 0.0 or self.w_phi > 0.0 or self.tau_l != 0.0
+                or self.tau_r != 0.0)
 
     def disarm(self) -> None:
         """Fade to zero within stop_fade_s, then off. Also the SIGTERM path."""
@@ -309,14 +331,18 @@ class SafetyLayer:
         self.target_mode = Mode.OFF
         self.saturation = 1.0
         self.slewed = False
+        self._g_wop = self._g_phi = 0.0
 
     # the tick
 
-    def step(self, dt_s: float, u_wop_l: float = 0.0, u_wop_r: float = 0.0,
-             u_phi_l: float = 0.0, u_phi_r: float = 0.0) -> tuple[float, float]:
+    def step(self, dt_s: float, wop: tuple[float, ...] = NO_OUTPUT,
+             phi: tuple[float, ...] = NO_OUTPUT, dtheta_l: float = 0.0,
+             dtheta_r: float = 0.0) -> tuple[float, float]:
         """Advance ramps by dt and return the torque command (τ_l, τ_r) in N·m.
 
-        u_* are the controller outputs in N·m/kg; those of modes not needed are ignored.
+        wop, phi: the controllers' evaluator outputs (u_l, u_r, leak_l, leak_r, diss_l, diss_r,
+        storage), N·m/kg and J/kg; those of modes not needed are ignored. dtheta_l, dtheta_r:
+        the hip rates (rad/s) the energy tanks book the command's power with.
         """
         if self.fault is not None:
             return 0.0, 0.0
@@ -326,36 +352,65 @@ class SafetyLayer:
         self._advance_weights(dt)
         self.loa = approach(self.loa, self.loa_target, self.ramps.loa_rate_per_s * dt)
 
-        ww, wp = self.w_wop, self.w_phi
-        ul = ur = 0.0
-        if ww > 0.0:
-            if not (_isfinite(u_wop_l) and _isfinite(u_wop_r)):
-                self.trip(FaultKind.NAN, f"WOP controller output u=({u_wop_l!r}, {u_wop_r!r})")
+        tank = self.tank
+        keep_l = 1.0 - tank.fade_l  # share of the leak terms taken out of the command
+        keep_r = 1.0 - tank.fade_r
+        mass_loa = self.loa * self.body_mass_kg
+        gw = mass_loa * self.w_wop
+        gp = mass_loa * self.w_phi
+        req_l = req_r = pas_l = pas_r = dis_l = dis_r = 0.0
+        gain_j = 0.0
+        if self.w_wop > 0.0 or self._g_wop > 0.0:
+            ul, ur, nl, nr, d_l, d_r, v = wop
+            if not _isfinite(ul + ur + nl + nr + d_l + d_r + v):
+                self.trip(FaultKind.NAN, f"WOP controller output not finite: {wop!r}")
                 return 0.0, 0.0
-            ul += ww * u_wop_l
-            ur += ww * u_wop_r
-        if wp > 0.0:
-            if not (_isfinite(u_phi_l) and _isfinite(u_phi_r)):
-                self.trip(FaultKind.NAN, f"PHI controller output u=({u_phi_l!r}, {u_phi_r!r})")
+            pas_l += gw * (ul - nl)
+            pas_r += gw * (ur - nr)
+            req_l += gw * (ul - keep_l * nl)
+            req_r += gw * (ur - keep_r * nr)
+            dis_l += gw * d_l
+            dis_r += gw * d_r
+            gain_j -= (gw - self._g_wop) * v
+        if self.w_phi > 0.0 or self._g_phi > 0.0:
+            ul, ur, nl, nr, d_l, d_r, v = phi
+            if not _isfinite(ul + ur + nl + nr + d_l + d_r + v):
+                self.trip(FaultKind.NAN, f"PHI controller output not finite: {phi!r}")
                 return 0.0, 0.0
-            ul += wp * u_phi_l
-            ur += wp * u_phi_r
-        gain = self.loa * self.body_mass_kg
-        raw_l = gain * ul
-        raw_r = gain * ur
-        if not (_isfinite(raw_l) and _isfinite(raw_r)):
-            self.trip(FaultKind.NAN, f"torque request not finite: ({raw_l!r}, {raw_r!r})")
+            pas_l += gp * (ul - nl)
+            pas_r += gp * (ur - nr)
+            req_l += gp * (ul - keep_l * nl)
+            req_r += gp * (ur - keep_r * nr)
+            dis_l += gp * d_l
+            dis_r += gp * d_r
+            gain_j -= (gp - self._g_phi) * v
+        if not (_isfinite(req_l) and _isfinite(req_r)):
+            self.trip(FaultKind.NAN, f"torque request not finite: ({req_l!r}, {req_r!r})")
             return 0.0, 0.0
-        self.raw_l, self.raw_r = raw_l, raw_r
+        self.raw_l, self.raw_r = req_l, req_r
 
         lim = self.torque_limit_nm
-        sat_l, sat_r, self.saturation = saturate_vector(raw_l, raw_r, lim)
+        sat_l, sat_r, self.saturation = saturate_vector(req_l, req_r, lim)
         tl, tr = slew_vector(self.tau_l, self.tau_r, sat_l, sat_r,
                              self.limits.slew_nm_per_s * dt)
         self.slewed = tl != sat_l or tr != sat_r
         # the final clamp: never reached in exact arithmetic, kept against rounding
         tl = lim if tl > lim else (-lim if tl < -lim else tl)
         tr = lim if tr > lim else (-lim if tr < -lim else tr)
+
+        why = tank.account(dt, (tl - pas_l) * dtheta_l, (tr - pas_r) * dtheta_r,
+                           -dis_l * dtheta_l, -dis_r * dtheta_r, gain_j)
+        if why is not None:
+            if why == "empty":
+                self.trip(FaultKind.PASSIVITY, (
+                    f"energy tank empty and the command still injects (levels "
+                    f"{tank.level_l:.3f}/{tank.level_r:.3f} J of {tank.capacity_j:g} J; "
+                    f"tau=({tl:.2f}, {tr:.2f}) N·m, saturation {self.saturation:.3f})"))
+            else:
+                self.trip(FaultKind.NAN, f"energy tank booking not finite (rates "
+                          f"{dtheta_l!r}, {dtheta_r!r})")
+            return 0.0, 0.0
+        self._g_wop, self._g_phi = gw, gp
         self.tau_l, self.tau_r = tl, tr
         return tl, tr
 

@@ -5,7 +5,7 @@ import pytest
 
 from firmware_protocol.sim.gait import FourierGait
 from movexd.controller import basis
-from movexd.controller.compile import build_evaluator
+from movexd.controller.compile import OUTPUTS, build_evaluator
 from movexd.controller.files import ControllerSpec
 
 RNG_SEED = 20240611
@@ -24,6 +24,19 @@ def random_states(rng: np.random.Generator, n: int):
             rng.normal(0, 3, n), rng.uniform(-0.8, 1.2, n), rng.normal(0, 3, n))
 
 
+def _expected_outputs(co, x):
+    """What the evaluator must return, from the vectorised library: u, the leak and damping
+    parts, and the conservative terms' potential (zero standing)."""
+    def part(cls):
+        return basis.evaluate_many({k: v for k, v in co.items() if basis.get(k).cls == cls}, *x)
+    ul, ur = basis.evaluate_many(co, *x)
+    nl, nr = part("leak")
+    dl, dr = part("diss")
+    v = sum(a * basis.potential(k, x[0], x[1]) for k, a in co.items()
+            if basis.get(k).cls == "cons")
+    return ul, ur, nl, nr, dl, dr, v + np.zeros_like(ul)
+
+
 @pytest.mark.parametrize("mode", basis.MODES)
 def test_compiled_matches_vectorised(mode):
     rng = np.random.default_rng(RNG_SEED)
@@ -31,19 +44,29 @@ def test_compiled_matches_vectorised(mode):
         co = random_coefficients(mode, rng)
         ev = build_evaluator(co)
         x = random_states(rng, 200)
-        ul, ur = basis.evaluate_many(co, *x)
+        want = _expected_outputs(co, x)
         for i in range(200):
-            cl, cr = ev(*(float(a[i]) for a in x))
-            assert type(cl) is float and type(cr) is float
-            assert abs(cl - ul[i]) <= 1e-12 * max(1.0, abs(ul[i]))
-            assert abs(cr - ur[i]) <= 1e-12 * max(1.0, abs(ur[i]))
+            got = ev(*(float(a[i]) for a in x))
+            assert len(got) == len(OUTPUTS) and all(type(g) is float for g in got)
+            for name, g, w in zip(OUTPUTS, got, want, strict=True):
+                assert abs(g - w[i]) <= 1e-12 * max(1.0, abs(w[i])), name
 
 
 def test_compiled_source_holds_only_nonzero_terms():
     ev = build_evaluator({"c_lin": 0.5, "g_sin": 0.0, "p_cosg": 0.0, "d_visc": -0.1})
     body = ev.source.split("def controller", 1)[1]
     assert "sin(" not in body and "cos(" not in body and "phi_l" not in body
-    assert ev(0.2, -0.1, 1.0, 2.0, 99.0, 99.0) == (0.5 * 0.2 - 0.1 * 1.0, 0.5 * -0.1 - 0.1 * 2.0)
+    u_l, u_r, n_l, n_r, d_l, d_r, v = ev(0.2, -0.1, 1.0, 2.0, 99.0, 99.0)
+    assert (u_l, u_r) == (0.5 * 0.2 - 0.1 * 1.0, 0.5 * -0.1 - 0.1 * 2.0)
+    assert (n_l, n_r, d_l, d_r) == (0.0, 0.0, -0.1 * 1.0, -0.1 * 2.0)
+    assert v == pytest.approx(0.5 * (0.2 ** 2 + 0.1 ** 2) / 2, abs=1e-15)
+
+
+def test_split_evaluator_costs_little_source():
+    """The split adds no term evaluation: each term appears once per hip, plus the potential."""
+    co = {"c_sindiff": 0.3, "g_cub": -0.1, "p_sing": -0.2, "d_visc": -0.01}
+    src = build_evaluator(co).source
+    assert src.count("sin(theta_l - theta_r)") == 1 and src.count("sin(phi_l)") == 1
 
 
 def test_wop_evaluator_ignores_phi():
@@ -118,11 +141,18 @@ def test_other_rate_leak_term_power_and_work():
     assert _cycle_work({"l_db": -0.5}, gait) > 1e-3
 
 
-def test_damping_term_only_absorbs_power():
+@pytest.mark.parametrize("term", [t for t in basis.TERMS if t.cls == "diss"], ids=lambda t: t.name)
+def test_damping_terms_only_absorb_power(term):
     rng = np.random.default_rng(5)
     x = random_states(rng, 500)
-    ul, ur = basis.evaluate_many({"d_visc": -0.7}, *x)
-    assert np.all(ul * x[2] + ur * x[3] <= 0.0)
+    ul, ur = basis.evaluate_many({term.name: -0.7}, *x)
+    power = ul * x[2] + ur * x[3]
+    assert np.all(power <= 0.0) and np.min(power) < -0.1
+
+
+@pytest.mark.parametrize("term", [t for t in basis.TERMS if t.cls == "cons"], ids=lambda t: t.name)
+def test_potentials_are_zero_standing(term):
+    assert basis.potential(term.name, 0.0, 0.0) == 0.0
 
 
 def test_library_metadata():
@@ -130,10 +160,11 @@ def test_library_metadata():
         assert t.cls in basis.CLASSES
         assert ("wop" in t.modes) == (not t.needs_imu)
     wop = {t.name for t in basis.mode_terms("wop")}
-    assert len(wop) == 14 and len(basis.mode_terms("phi")) == 22
+    assert len(wop) == 14 and len(basis.mode_terms("phi")) == 25
     # the base set is the design notes' basis: strict WOP has no leak term
     assert {t.cls for t in basis.fit_terms("wop", "base")} == {"cons", "gyro", "diss"}
-    assert len(basis.fit_terms("wop", "base")) == 13 and len(basis.fit_terms("phi", "base")) == 21
+    assert len(basis.fit_terms("wop", "base")) == 13 and len(basis.fit_terms("phi", "base")) == 23
+    assert not set(basis.RETIRED) & {t.name for t in basis.fit_terms("phi", "extended")}
     assert {t.name for t in basis.fit_terms("wop", "extended")} == wop
     assert all(basis.get(n).cls == "leak" for n in basis.EXTENDED_ONLY)
     with pytest.raises(ValueError, match="allowed: base, extended"):
@@ -146,4 +177,6 @@ def test_library_metadata():
 def test_all_terms_except_cosg_vanish_upright():
     zl, zr = basis.design_matrix([t.name for t in basis.TERMS], *([0.0] * 6))
     nonzero = {t.name for t, v in zip(basis.TERMS, zl[0], strict=True) if v != 0.0}
-    assert nonzero == {"p_cosg"} and math.isclose(zr[0][-1], 1.0)
+    i = [t.name for t in basis.TERMS].index("p_cosg")
+    assert nonzero == {"p_cosg"} and math.isclose(zr[0][i], 1.0)
+    assert "p_cosg" in basis.RETIRED  # so no fit can give torque standing straight

@@ -115,5 +115,5 @@ def test_shipped_controllers_load_with_provenance(mode):
     assert prov["data"][0]["kind"] == "bovi2011" and len(prov["data"][0]["sha256"]) == 64
     assert {"LG-N", "SA", "SD"} <= set(prov["tasks"])
     assert len(spec.nonzero) >= 3
-    u_l, u_r = spec.compile()(0.3, -0.1, 1.0, -1.0, 0.2, 1.2)
+    u_l, u_r = spec.compile()(0.3, -0.1, 1.0, -1.0, 0.2, 1.2)[:2]
     assert math.isfinite(u_l) and math.isfinite(u_r) and abs(u_l) < 5 and abs(u_r) < 5

@@ -17,22 +17,52 @@ def bovi():
 
 @needs_data
 @pytest.mark.parametrize("mode,lam", [("wop", 1e-3), ("phi", 1e-2)])
-def test_fista_agrees_with_clarabel_on_bovi(bovi, mode, lam):
+def test_fista_and_clarabel_agree_with_the_reference_on_bovi(bovi, mode, lam):
     pytest.importorskip("cvxpy", reason="cvxpy not installed (extra 'tools')")
-    cfg = fitting.FitConfig(mode=mode, lam=lam)
-    A, b, scale, nonpos, names = fitting.build_problem(bovi, cfg)
-    f = solver.fista(A, b, lam, nonpos)
-    r = solver.clarabel(A, b, lam, nonpos)
-    assert abs(f.objective - r.objective) / r.objective < 1e-9
-    assert np.max(np.abs(f.x - r.x)) < 1e-6
-    assert f.kkt_residual < 1e-8
-    assert f.objective <= r.objective * (1 + 1e-12)  # FISTA + polish is at least as good
-    assert np.all(f.x[nonpos] <= 0)
+    cfg = fitting.FitConfig(mode=mode, lam=lam, energy="none")
+    A, b, scale, nonpos, names, _ = fitting.build_problem(bovi, cfg)
+    G, c, bb = A.T @ A, A.T @ b, float(b @ b)
+    r = solver.reference(A, b, lam, nonpos)
+    for s in (solver.fista(G, c, bb, lam, nonpos), solver.clarabel(G, c, bb, lam, nonpos)):
+        assert abs(s.objective - r.objective) / r.objective < 1e-9, s.solver
+        assert np.max(np.abs(s.x - r.x)) < 1e-6, s.solver
+        assert s.kkt_residual < 1e-8, s.solver
+        assert s.objective <= r.objective * (1 + 1e-12)  # exact polish: at least as good
+        assert np.all(s.x[nonpos] <= 0)
+
+
+@needs_data
+def test_energy_constraints_are_held_by_the_solver(bovi):
+    """With energy = per-cycle the fit itself holds leak + damping energy <= 0 on every closed
+    training cycle and hip (no check afterwards), and agrees with the cvxpy reference."""
+    pytest.importorskip("cvxpy", reason="cvxpy not installed (extra 'tools')")
+    cfg = fitting.FitConfig(mode="phi", lam=1e-3, energy="per-cycle")
+    A, b, scale, nonpos, names, C = fitting.build_problem(bovi, cfg)
+    assert C is not None and C.shape[0] >= 20
+    G, c, bb = A.T @ A, A.T @ b, float(b @ b)
+    s = solver.clarabel(G, c, bb, 1e-3, nonpos, C)
+    r = solver.reference(A, b, 1e-3, nonpos, C)
+    assert abs(s.objective - r.objective) / r.objective < 1e-8
+    assert s.kkt_residual < 1e-8 and s.active_energy_rows >= 1
+    assert np.max(C @ s.x) <= 1e-12
+    free = solver.clarabel(G, c, bb, 1e-3, nonpos)
+    assert np.max(C @ free.x) > 1e-3  # the constraint binds: without it the fit injects
+    res = fitting.fit(bovi, cfg)
+    prob = fitting.Problem(bovi, "phi")
+    a = prob.alpha(res.coefficients)
+    for i in np.flatnonzero(prob.energy_ok):
+        assert np.all(prob.energy[i] @ a <= 1e-9)  # J/kg per cycle and hip
+
+
+def test_fista_refuses_energy_rows():
+    G = np.eye(3)
+    with pytest.raises(ValueError, match="clarabel"):
+        solver.solve(G, np.ones(3), 3.0, 0.1, np.zeros(3, bool), np.ones((1, 3)), "fista")
 
 
 @needs_data
 def test_fits_are_deterministic(bovi):
-    cfg = fitting.FitConfig(mode="phi", lam=3e-3)
+    cfg = fitting.FitConfig(mode="phi", lam=3e-3, energy="per-cycle")
     a = fitting.fit(bovi, cfg)
     b = fitting.fit(list(bovi), cfg)
     assert a.coefficients == b.coefficients  # bit-identical
@@ -56,8 +86,9 @@ def test_damping_constraint_holds():
     A /= np.linalg.norm(A, axis=0)
     b = A @ np.array([0.5, 1.0, -0.2, 0.0]) + 0.01 * rng.normal(size=200)
     nonpos = np.array([True, False, False, False])
-    s = solver.fista(A, b, 1e-3, nonpos)
-    assert s.x[0] == 0.0 and s.kkt_residual < 1e-9  # wants +0.5, held at the bound
+    for s in (solver.fista(A.T @ A, A.T @ b, float(b @ b), 1e-3, nonpos),
+              solver.clarabel(A.T @ A, A.T @ b, float(b @ b), 1e-3, nonpos)):
+        assert s.x[0] == 0.0 and s.kkt_residual < 1e-9  # wants +0.5, held at the bound
 
 
 def test_metrics():

@@ -76,6 +76,12 @@ class Gen:
         return DT if x < 0.6 else (self.r.uniform(0, 0.1) if x < 0.9 else self.f(0.01))
 
 
+def outputs(u):
+    """(wop, phi) evaluator outputs for the commands (u_wop_l, u_wop_r, u_phi_l, u_phi_r), all
+    lossless (no leak, no damping, zero storage)."""
+    return (u[0], u[1], 0.0, 0.0, 0.0, 0.0, 0.0), (u[2], u[3], 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 def within(x: float, lim: float) -> bool:
     return abs(x) <= lim
 
@@ -205,7 +211,7 @@ def _layer_property(seed, picked):
             u = (g.f(), g.f(), g.f(), g.f())
         prev = (layer.tau_l, layer.tau_r)
         was_faulted = layer.fault is not None
-        tl, tr = layer.step(dt, *u)
+        tl, tr = layer.step(dt, *outputs(u))
         assert math.isfinite(tl) and math.isfinite(tr)
         assert within(tl, lim) and within(tr, lim)
         assert 0.0 <= layer.loa <= LIMITS.loa_max
@@ -254,7 +260,7 @@ def test_sensor_checks_total_and_nan_first(a, b, c, d, age):
 def _run(layer: SafetyLayer, seconds: float, u: tuple[float, float, float, float]):
     out = []
     for _ in range(round(seconds / DT)):
-        out.append(layer.step(DT, *u))
+        out.append(layer.step(DT, *outputs(u)))
     return out
 
 
@@ -263,7 +269,7 @@ def test_starts_off_and_assistance_needs_arming():
     assert layer.mode is Mode.OFF and not layer.armed
     with pytest.raises(Refused, match="not armed"):
         layer.request_mode(Mode.WOP)
-    assert layer.step(DT, 1, 1, 1, 1) == (0.0, 0.0)
+    assert layer.step(DT, *outputs((1, 1, 1, 1))) == (0.0, 0.0)
 
 
 def test_mode_change_fades_in_without_a_step():
@@ -321,7 +327,7 @@ def test_fault_zeroes_at_once_latches_and_clear_returns_to_off():
     layer.request_mode(Mode.WOP)
     assert _run(layer, 1.1, (0.2, 0.2, 0, 0))[-1][0] > 5.0
     layer.trip(FaultKind.STALE_JOINT, "encoder stream stopped", t_ns=123)
-    assert layer.step(DT, 0.2, 0.2, 0, 0) == (0.0, 0.0)
+    assert layer.step(DT, *outputs((0.2, 0.2, 0, 0))) == (0.0, 0.0)
     assert _run(layer, 0.5, (0.2, 0.2, 0, 0))[-1] == (0.0, 0.0)
     with pytest.raises(Refused, match="clear first"):
         layer.request_mode(Mode.ZERO)
@@ -330,7 +336,7 @@ def test_fault_zeroes_at_once_latches_and_clear_returns_to_off():
     cleared = layer.clear()
     assert cleared is not None and cleared.detail == "encoder stream stopped"
     assert layer.mode is Mode.OFF and not layer.armed
-    assert layer.step(DT, 0.2, 0.2, 0, 0) == (0.0, 0.0)
+    assert layer.step(DT, *outputs((0.2, 0.2, 0, 0))) == (0.0, 0.0)
     assert [f.kind for f in layer.history] == [FaultKind.STALE_JOINT]
 
 
@@ -338,9 +344,9 @@ def test_nan_controller_output_is_a_fault_only_when_used():
     layer = SafetyLayer(LIMITS, RAMPS, 75.0, loa=0.4)
     layer.arm()
     layer.request_mode(Mode.WOP)
-    layer.step(DT, 0.1, 0.1, math.nan, math.nan)  # PHI not in use: ignored
+    layer.step(DT, *outputs((0.1, 0.1, math.nan, math.nan)))  # PHI not in use: ignored
     assert layer.fault is None
-    layer.step(DT, 0.1, math.inf, 0, 0)
+    layer.step(DT, *outputs((0.1, math.inf, 0, 0)))
     assert layer.fault is not None and layer.fault.kind is FaultKind.NAN
 
 

@@ -5,6 +5,7 @@ Each term is written once, for the LEFT hip, as an expression in the per-hip var
     a, da   own hip angle and rate            (left: theta_l;  right: theta_r)
     b, db   other hip angle and rate          (left: theta_r;  right: theta_l)
     g, dg   own global thigh angle and rate   (left: phi_l = phi + theta_l - theta_r; right: phi)
+    o       other global thigh angle          (left: phi;  right: phi_l)
     s, ds   pelvis (trunk) angle and rate, shared: psi = phi - theta_r (backward lean positive)
 
 The right-hip entry is the same expression with the legs swapped, and one coefficient serves both
@@ -12,16 +13,20 @@ hips (mirror symmetry). The same expression text drives the vectorised numpy eva
 fit and the straight-line scalar code generated for the daemon (see compile.py), so the two cannot
 drift apart. Angles in rad, rates in rad/s, flexion positive; u in N*m/kg.
 
-Passivity classes (design notes, controller.md section 3):
-  cons  u = alpha * grad V(theta) for a symmetric potential V: conservative, zero work per cycle.
-  gyro  u_l = c(theta) * dtheta_r, u_r = -c(theta) * dtheta_l, c antisymmetric: zero power.
-  diss  u = alpha * dtheta_own with alpha <= 0: damping.
-  leak  anything else (every phi term, and l_db): power through the T_ext leak port, to be
-        monitored.
+Passivity classes, with the argument for each in docs/controller.md ("Passivity"):
+  cons  u = alpha * grad V(theta) for a symmetric potential V(theta_l, theta_r): conservative,
+        zero work over any closed cycle. theta only: phi is a coordinate of its own, so a term
+        in phi is never the gradient of a potential in theta.
+  gyro  u_l = c * dtheta_r, u_r = -c * dtheta_l, with c(theta, phi) changing sign when the legs
+        swap: zero power at every instant, whatever c depends on.
+  diss  u = alpha * k(theta, phi) * dtheta_own with k >= 0 and alpha <= 0: damping, power <= 0.
+  leak  anything else (the phi terms with no such structure, and l_db): power through the
+        paper's T_ext port; admitted only within the run-time energy tank (movexd/safety.py),
+        and the fit holds their net energy per training cycle at or below zero.
 
-Basis sets for fitting: "base" is the design notes' basis (for WOP: strictly passive, no leak);
-"extended" adds the theta-only leak terms in EXTENDED_ONLY (the notes' "looser WOP"). A controller
-file may use any term of its mode; the set only says what a fit may choose from.
+Basis sets for fitting: "base" (for WOP: strictly passive, no leak) and "extended", which adds
+the theta-only leak terms in EXTENDED_ONLY. RETIRED terms stay loadable (older files) but no fit
+chooses them. A controller file may use any term of its mode.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ _VAR_INPUTS: dict[str, frozenset[str]] = {
     "db": frozenset({"dtheta"}),
     "g": frozenset({"theta", "phi"}),
     "dg": frozenset({"dtheta", "dphi"}),
+    "o": frozenset({"theta", "phi"}),
     "s": frozenset({"theta", "phi"}),
     "ds": frozenset({"dtheta", "dphi"}),
 }
@@ -100,8 +106,8 @@ TERMS: tuple[BasisTerm, ...] = (
     BasisTerm("g_cub", "gyro", "(a**3 - b**3)*db", "c = a**3 - b**3"),
     BasisTerm("g_sin", "gyro", "sin(a - b)*db", "c = sin(a - b)"),
     BasisTerm("g_mix", "gyro", "a*b*(a - b)*db", "c = a*b*(a - b)"),
-    # dissipative: coefficient constrained <= 0
-    BasisTerm("d_visc", "diss", "da", "R >= 0 (alpha <= 0)"),
+    # dissipative: coefficient constrained <= 0, weight k >= 0
+    BasisTerm("d_visc", "diss", "da", "k = 1 (alpha <= 0)"),
     # leak without phi (extended basis only): the other hip's rate. Not gyroscopic (c = 1 is not
     # antisymmetric), not damping (power 2*alpha*dtheta_l*dtheta_r is indefinite): with
     # alpha < 0 it injects energy while the hips swing in antiphase, as in walking.
@@ -113,15 +119,30 @@ TERMS: tuple[BasisTerm, ...] = (
     BasisTerm("p_g", "leak", "g", "global thigh angle"),
     BasisTerm("p_g2", "leak", "g**2", ""),
     BasisTerm("p_g3", "leak", "g**3", ""),
-    BasisTerm("p_dg", "leak", "dg", "global thigh rate (right hip: the IMU gyro)"),
-    BasisTerm("p_gdg", "leak", "g*dg", ""),
-    BasisTerm("p_cosg", "leak", "cos(g)", "nonzero upright: held down by W0"),
+    BasisTerm("p_dg", "leak", "dg", "global thigh rate = own hip rate + pelvis rate; alpha > 0 "
+              "is negative damping: metered by the tank"),
+    BasisTerm("p_gdg", "leak", "g*dg", "anti-damps with the thigh flexed: metered by the tank"),
+    BasisTerm("p_cosg", "leak", "cos(g)", "retired: a constant at standing (W0 forbids it)"),
+    # gyroscopic in phi (PHI only): c = h(own thigh) - h(other thigh) changes sign with the legs
+    BasisTerm("q_sin", "gyro", "(sin(g) - sin(o))*db", "c = sin(phi_l) - sin(phi_r)"),
+    BasisTerm("q_sq", "gyro", "(g**2 - o**2)*db", "c = phi_l**2 - phi_r**2"),
+    # dissipative in phi (PHI only): damping that grows with the thigh angle
+    BasisTerm("r_g2", "diss", "g**2*da", "k = phi_own**2 (alpha <= 0)"),
 )
 # fmt: on
+
+# Version of this library: the meaning of every term name. Recorded in controller files written
+# by movex-fit. 2: the angle zero is standing straight (fit data zeroed as the daemon is); p_cosg
+# retired; q_sin, q_sq, r_g2 added.
+BASIS_VERSION = 2
 
 BY_NAME: dict[str, BasisTerm] = {t.name: t for t in TERMS}
 BASIS_SETS = ("base", "extended")
 EXTENDED_ONLY = frozenset({"l_db"})
+RETIRED = {
+    "p_cosg": "cos(phi) = 1 standing: beyond p_g2 it adds only a constant torque at standing, "
+              "which the W0 term exists to forbid",
+}
 
 
 def mode_terms(mode: str) -> tuple[BasisTerm, ...]:
@@ -135,7 +156,7 @@ def fit_terms(mode: str, basis_set: str = "base") -> tuple[BasisTerm, ...]:
     """Terms a fit of this mode may choose from: the base basis, or base + EXTENDED_ONLY."""
     if basis_set not in BASIS_SETS:
         raise ValueError(f"unknown basis set {basis_set!r}; allowed: {', '.join(BASIS_SETS)}")
-    terms = mode_terms(mode)
+    terms = tuple(t for t in mode_terms(mode) if t.name not in RETIRED)
     if basis_set == "base":
         terms = tuple(t for t in terms if t.name not in EXTENDED_ONLY)
     return terms
@@ -159,8 +180,10 @@ def _check_library() -> None:
                  if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
         if calls - set(FUNCTIONS):
             raise AssertionError(f"{t.name}: functions {sorted(calls - set(FUNCTIONS))}")
-        if t.cls in ("cons", "gyro") and t.needs_imu:
-            raise AssertionError(f"{t.name}: a {t.cls} term may depend on theta only")
+        if t.cls == "cons" and t.needs_imu:
+            raise AssertionError(f"{t.name}: a cons term may depend on theta only")
+        if t.cls == "gyro" and not (t.expr.endswith("*db") and "db" not in t.expr[:-3]):
+            raise AssertionError(f"{t.name}: a gyro term is c * db with c free of rates")
         if (t.cls == "cons") != (t.potential is not None):
             raise AssertionError(f"{t.name}: potential iff conservative")
 
@@ -177,9 +200,9 @@ def hip_variables(theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi):
     phi_l = phi + theta_l - theta_r
     dphi_l = dphi + dtheta_l - dtheta_r
     left = {"a": theta_l, "b": theta_r, "da": dtheta_l, "db": dtheta_r,
-            "g": phi_l, "dg": dphi_l, "s": psi, "ds": dpsi}
+            "g": phi_l, "dg": dphi_l, "o": phi, "s": psi, "ds": dpsi}
     right = {"a": theta_r, "b": theta_l, "da": dtheta_r, "db": dtheta_l,
-             "g": phi, "dg": dphi, "s": psi, "ds": dpsi}
+             "g": phi, "dg": dphi, "o": phi_l, "s": psi, "ds": dpsi}
     return left, right
 
 
@@ -218,12 +241,18 @@ def evaluate_many(coefficients: Mapping[str, float], theta_l, theta_r, dtheta_l,
 
 
 def potential(name: str, theta_l, theta_r):
-    """Potential V of a conservative term (u = grad V), vectorised."""
+    """Potential V of a conservative term (u = grad V), vectorised; V = 0 standing (theta = 0)."""
     t = get(name)
     if t.potential is None:
         raise ValueError(f"{name} is a {t.cls} term; only cons terms have a potential")
-    return eval(t.potential, {"__builtins__": {}, **_NUMPY_FUNCS},  # noqa: S307
-                {"a": np.asarray(theta_l, float), "b": np.asarray(theta_r, float)})
+    env = {"__builtins__": {}, **_NUMPY_FUNCS}
+    v = eval(t.potential, env, {"a": np.asarray(theta_l, float),  # noqa: S307
+                                "b": np.asarray(theta_r, float)})
+    return v - eval(t.potential, env, {"a": 0.0, "b": 0.0})  # noqa: S307
+
+
+def class_of(name: str) -> str:
+    return get(name).cls
 
 
 def rename_expression(expr: str, mapping: Mapping[str, str]) -> str:

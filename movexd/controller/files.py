@@ -64,7 +64,8 @@ class ControllerSpec:
         return frozenset(out)
 
     def compile(self) -> Evaluator:
-        """Scalar evaluator (theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi) -> (u_l, u_r)."""
+        """Scalar evaluator (theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi) -> compile.OUTPUTS:
+        (u_l, u_r, leak_l, leak_r, diss_l, diss_r, storage)."""
         return build_evaluator(self.nonzero)
 
     def evaluate_many(self, theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi):
@@ -159,7 +160,7 @@ def to_document(spec: ControllerSpec) -> dict[str, Any]:
         "mode": spec.mode,
         "units": dict(UNITS),
         "conventions": dict(CONVENTIONS),
-        "terms": {k: float(v) for k, v in spec.coefficients.items()},
+        "terms": {k: float(v) for k, v in spec.coefficients.items() if v != 0.0},  # absent = 0
         "provenance": spec.provenance,
     }
 
