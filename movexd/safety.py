@@ -224,6 +224,7 @@ class SafetyLayer:
         self.tank = EnergyTank(pc.tank_capacity_j, pc.fade_start, pc.reserve)
         self._g_wop = 0.0  # gains (LOA · mass · weight) of the last tick, for the tank
         self._g_phi = 0.0
+        self.fade_l = self.fade_r = 1.0  # the leak share's factors in the last command
         if loa:
             self.request_loa(loa)
 
@@ -353,8 +354,10 @@ class SafetyLayer:
         self.loa = approach(self.loa, self.loa_target, self.ramps.loa_rate_per_s * dt)
 
         tank = self.tank
-        keep_l = 1.0 - tank.fade_l  # share of the leak terms taken out of the command
-        keep_r = 1.0 - tank.fade_r
+        # the leak share's factors for this tick's command (from the levels before this tick)
+        self.fade_l, self.fade_r = tank.fade_l, tank.fade_r
+        keep_l = 1.0 - self.fade_l  # share of the leak terms taken out of the command
+        keep_r = 1.0 - self.fade_r
         mass_loa = self.loa * self.body_mass_kg
         gw = mass_loa * self.w_wop
         gp = mass_loa * self.w_phi

@@ -110,10 +110,47 @@ def test_shipped_controllers_load_with_provenance(mode):
     assert spec.mode == mode
     assert spec.needs_imu == (mode == "phi")
     prov = spec.provenance
-    for key in ("tool", "created", "data", "tasks", "weights", "lam", "solver", "cv"):
+    for key in ("tool", "created", "data", "tasks", "weights", "lam", "solver", "cv",
+                "basis_version", "git_commit", "energy"):
         assert key in prov, key
-    assert prov["data"][0]["kind"] == "bovi2011" and len(prov["data"][0]["sha256"]) == 64
-    assert {"LG-N", "SA", "SD"} <= set(prov["tasks"])
+    # fitted on the paper's own source, the 10 Camargo subjects, zeroed standing straight
+    assert {d["kind"] for d in prov["data"]} == {"locohub"} and len(prov["data"]) == 5
+    assert all(len(d["sha256"]) == 64 for d in prov["data"])
+    assert prov["data"][0]["standing_zero"]["method"] == "mean pelvis angle in level walking"
+    assert len(prov["cv"]["folds"]) == 10 and prov["cv"]["nested"]
+    assert set(prov["cv"]["per_task"]) >= {"LG", "SA", "SD", "RA", "RD"}
+    assert {"level_walking", "stair_ascent", "stair_descent"} <= set(prov["tasks"])
+    assert prov["try_train"]["rule"].startswith("added only if")
     assert len(spec.nonzero) >= 3
+    # the file lists only its nonzero terms; the loader fills in the rest as zero
+    doc = yaml.safe_load((SHIPPED / f"{mode}.yaml").read_text())
+    assert set(doc["terms"]) == set(spec.nonzero)
     u_l, u_r = spec.compile()(0.3, -0.1, 1.0, -1.0, 0.2, 1.2)[:2]
     assert math.isfinite(u_l) and math.isfinite(u_r) and abs(u_l) < 5 and abs(u_r) < 5
+
+
+@pytest.mark.parametrize("mode", ["wop", "phi"])
+def test_shipped_controllers_give_no_torque_standing_straight(mode):
+    """theta = phi = 0 is standing straight, as the daemon's standing calibration zeroes it;
+    there (no motion) the shipped controllers must give |u| <= 0.01 N*m/kg (the W0 aim)."""
+    spec = load_controller(SHIPPED / f"{mode}.yaml")
+    u_l, u_r = spec.compile()(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:2]
+    assert abs(u_l) <= 0.01 and abs(u_r) <= 0.01
+    ul, ur = spec.evaluate_many(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert abs(ul[0]) <= 0.01 and abs(ur[0]) <= 0.01
+
+
+def test_file_with_only_nonzero_terms_loads_missing_as_zero(tmp_path):
+    doc = _doc()
+    doc["terms"] = {"c_sindiff": 0.3}
+    spec = load_controller(_write(tmp_path, doc))
+    assert spec.coefficients["c_sindiff"] == 0.3 and spec.coefficients["c_lin"] == 0.0
+    assert spec.nonzero == {"c_sindiff": 0.3}
+
+
+def test_saved_file_lists_only_nonzero_terms(tmp_path):
+    spec = ControllerSpec("wop", {"c_lin": -0.5, "g_lin": 0.0, "c_sq": 0.0}, {"note": "x"})
+    p = tmp_path / "s.yaml"
+    save_controller(spec, p)
+    assert yaml.safe_load(p.read_text())["terms"] == {"c_lin": -0.5}
+    assert load_controller(p).coefficients["g_lin"] == 0.0

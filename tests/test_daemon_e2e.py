@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from movexd.control.client import ControlError
-from movexd.controller import load_controller
+from movexd.controller import ControllerSpec, basis, load_controller
 
 from .daemon_proc import FLAG_CROSSFADE, FLAG_FAULT, FLAG_MCU_ARMED, REPO, DaemonProc, tau_peak
 
@@ -293,6 +293,14 @@ def _weights(col, idx, spec_a, spec_b):
     return t[order], w[order]
 
 
+def _leak(spec, col, idx):
+    """The leak terms' part of a controller's output on the recorded states."""
+    leak = ControllerSpec(spec.mode, {k: v for k, v in spec.coefficients.items()
+                                      if basis.get(k).cls == "leak"})
+    args = [col[k][idx] for k in ("theta_l", "theta_r", "dtheta_l", "dtheta_r", "phi", "dphi")]
+    return leak.evaluate_many(*args)
+
+
 def test_mode_and_loa_changes_ramp_without_a_step(clean):
     d = clean
     cfg = d.config
@@ -379,8 +387,14 @@ def test_mode_and_loa_changes_ramp_without_a_step(clean):
     rise_s = (col["time_ns"][rising[-1]] - col["time_ns"][rising[0]]) / 1e9
     assert 0.9 * 0.3 / loa_rate <= rise_s <= 1.1 * 0.3 / loa_rate + 0.05, rise_s
     clean_ticks = seg[(flags[seg] & 3) == 0]  # neither saturated nor slew-limited
-    for side in ("l", "r"):
-        want = col["loa"][clean_ticks] * mass * col[f"u_{side}"][clean_ticks]
+    assert len(clean_ticks) > 50
+    # PHI alone here: tau = LOA * mass * (u - (1 - fade) * leak), the energy tank's fade
+    # taking out part of the leak terms' share (fade = 1 while the tank is above fade start)
+    leak_l, leak_r = _leak(phi, col, clean_ticks)
+    for side, leak in (("l", leak_l), ("r", leak_r)):
+        fade = col[f"fade_{side}"][clean_ticks]
+        u = col[f"u_{side}"][clean_ticks] - (1.0 - fade) * leak
+        want = col["loa"][clean_ticks] * mass * u
         assert np.allclose(col[f"tau_cmd_{side}"][clean_ticks], want, atol=2e-3, rtol=1e-4)
 
     # 5. off fades out within ramps.stop_fade_s (+ a tick), then disarms the MCU

@@ -23,7 +23,7 @@ FIELDS: tuple[str, ...] = (
     "loa",                     # level of assistance actually applied, fraction 0..1
     "flags",                   # bit field of safety/sensor flags (daemon-defined)
     "overruns",                # loop overruns so far
-    "tank_l_j", "tank_r_j",    # energy tank levels per hip, J (movexd/passivity.py)
-    "fade_l", "fade_r",        # leak-share factor per hip, 0..1 (1: the full command)
+    "tank_l_j", "tank_r_j",    # energy tank levels per hip after the tick, J (movexd/passivity.py)
+    "fade_l", "fade_r",        # leak-share factor per hip in this tick's command, 0..1 (1: all)
 )
 INDEX = {name: i for i, name in enumerate(FIELDS)}

@@ -261,9 +261,11 @@ def _git_commit() -> str:
     try:
         head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
                               text=True, timeout=5, check=True).stdout.strip()
+        # dirty: the code differs from the commit (a refitted controller file does not count)
         dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=5, check=True).stdout.strip()
+                                "--untracked-files=no", "--", "movexd", "pyproject.toml"],
+                               capture_output=True, text=True, timeout=5,
+                               check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown (not a git checkout)"
     return head + ("-dirty" if dirty else "")

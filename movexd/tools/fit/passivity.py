@@ -34,6 +34,7 @@ LOOP_SAMPLES = 2048
 TICK_S = 0.002
 DEFAULT_LOA_MASS_KG = 60.0  # loa_max 60 % x 100 kg: saturation active on most loops
 MAX_LOOP_S = 30.0  # a loop through the safety layer runs until the tanks settle, at most this
+FADED = 0.1  # a run ends "faded out" when the leak share is below this
 
 
 @dataclass(frozen=True)
@@ -230,7 +231,7 @@ def _summary(rows: list[dict], loa_mass_kg: float, loa: float, mass: float, cfg:
             "passivity_faults": sum(r["fault"] == FaultKind.PASSIVITY.value for r in rows),
             "other_faults": sum(r["fault"] not in (None, FaultKind.PASSIVITY.value)
                                 for r in rows),
-            "faded_out": sum(r["end_fade"] == 0.0 for r in rows)}
+            "faded_out": sum(r["end_fade"] < FADED for r in rows)}
 
 
 def through_safety(spec: ControllerSpec, loops: Sequence[Loop], cfg: Config,
@@ -275,7 +276,7 @@ def data_through_safety(spec: ControllerSpec, cycles: Sequence[GaitCycle], cfg: 
         out[task] = {"n": len(rows), "stride_j_mean": float(np.mean(fp)) if fp else None,
                      "stride_tank_j_mean": float(np.mean(ft)) if ft else None,
                      "passivity_faults": sum(r["fault"] == "passivity" for r in rows),
-                     "faded_out": sum(r["end_fade"] == 0.0 for r in rows),
+                     "faded_out": sum(r["end_fade"] < FADED for r in rows),
                      "seconds_mean": float(np.mean([r["seconds"] for r in rows])),
                      "worst_unaccounted_j": float(max(abs(r["unaccounted_j"]) for r in rows))}
     return out
