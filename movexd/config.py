@@ -141,10 +141,10 @@ class LimitsConfig:
 
 @dataclass(frozen=True, slots=True)
 class PassivityConfig:
-    # The energy tank per hip (movexd/passivity.py): the most energy, in J, the parts of the
+    # The energy tank (movexd/passivity.py), both hips: the most energy, in J, the parts of the
     # command without a passivity proof (leak terms, saturation, slew, gain changes) may deliver
     # beyond what they take back. Full at arming; refilled only by energy taken out of the wearer.
-    tank_capacity_j: float = 20.0
+    tank_capacity_j: float = 40.0
     fade_start: float = 0.5  # fraction (file: fade_start_percent): the leak share fades below
     reserve: float = 0.1  # fraction (file: reserve_percent): leak share zero at and below
 
@@ -446,7 +446,7 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     dflt = PassivityConfig()
     passivity = PassivityConfig(
         tank_capacity_j=r.number(d, "tank_capacity_j", "passivity.", dflt.tank_capacity_j, 0.1,
-                                 1000.0, unit="J per hip"),
+                                 1000.0, unit="J"),
         fade_start=r.number(d, "fade_start_percent", "passivity.", dflt.fade_start * 100, 1.0,
                             100.0, unit="% of the capacity") / 100,
         reserve=r.number(d, "reserve_percent", "passivity.", dflt.reserve * 100, 0.0, 99.0,
@@ -510,7 +510,8 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     if r.errors:
         raise ConfigError(source, r.errors)
     return Config(link=link, imu=imu, loop=loop, estimation=estimation, limits=limits,
-                  passivity=passivity, ramps=ramps, subject=subject, controllers=controllers, control=control,
+                  passivity=passivity, ramps=ramps, subject=subject, controllers=controllers,
+                  control=control,
                   telemetry=telemetry, log=log, calibration=calibration,
                   source=Path(source) if source != "<config>" else None)
 

@@ -151,7 +151,7 @@ def render_faults(result: dict[str, Any]) -> str:
 _BLOCKS = " ▁▂▃▄▅▆▇█"
 _TRACES = (("theta_l", "θl", "rad"), ("theta_r", "θr", "rad"), ("phi", "φ", "rad"),
            ("tau_cmd_l", "τl", "N·m"), ("tau_cmd_r", "τr", "N·m"),
-           ("tank_l_j", "El", "J"), ("tank_r_j", "Er", "J"))
+           ("tank_j", "E", "J"), ("tank_fade", "fd", ""))
 
 
 def sparkline(values: Sequence[float], width: int) -> tuple[str, float, float]:

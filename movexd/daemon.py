@@ -420,7 +420,7 @@ class Daemon:
                self.dphi, self.u_l, self.u_r, tau_l, tau_r, self.tau_meas_l, self.tau_meas_r,
                s.target_mode.value, s.loa, flags,
                self.scheduler.overruns if self.scheduler is not None else 0,
-               s.tank.level_l, s.tank.level_r, s.fade_l, s.fade_r)
+               s.tank.level_j, s.fade, s.tank.np_l_j, s.tank.np_r_j)
         self.recent.append(rec)
         if self.telemetry is not None:
             self.telemetry.record(rec)

@@ -224,7 +224,7 @@ class SafetyLayer:
         self.tank = EnergyTank(pc.tank_capacity_j, pc.fade_start, pc.reserve)
         self._g_wop = 0.0  # gains (LOA · mass · weight) of the last tick, for the tank
         self._g_phi = 0.0
-        self.fade_l = self.fade_r = 1.0  # the leak share's factors in the last command
+        self.fade = 1.0  # the leak share's factor in the last command
         if loa:
             self.request_loa(loa)
 
@@ -354,10 +354,9 @@ class SafetyLayer:
         self.loa = approach(self.loa, self.loa_target, self.ramps.loa_rate_per_s * dt)
 
         tank = self.tank
-        # the leak share's factors for this tick's command (from the levels before this tick)
-        self.fade_l, self.fade_r = tank.fade_l, tank.fade_r
-        keep_l = 1.0 - self.fade_l  # share of the leak terms taken out of the command
-        keep_r = 1.0 - self.fade_r
+        # the leak share's factor for this tick's command (from the level before this tick)
+        self.fade = tank.fade
+        keep = 1.0 - self.fade  # share of the leak terms taken out of the command
         mass_loa = self.loa * self.body_mass_kg
         gw = mass_loa * self.w_wop
         gp = mass_loa * self.w_phi
@@ -370,8 +369,8 @@ class SafetyLayer:
                 return 0.0, 0.0
             pas_l += gw * (ul - nl)
             pas_r += gw * (ur - nr)
-            req_l += gw * (ul - keep_l * nl)
-            req_r += gw * (ur - keep_r * nr)
+            req_l += gw * (ul - keep * nl)
+            req_r += gw * (ur - keep * nr)
             dis_l += gw * d_l
             dis_r += gw * d_r
             gain_j -= (gw - self._g_wop) * v
@@ -382,8 +381,8 @@ class SafetyLayer:
                 return 0.0, 0.0
             pas_l += gp * (ul - nl)
             pas_r += gp * (ur - nr)
-            req_l += gp * (ul - keep_l * nl)
-            req_r += gp * (ur - keep_r * nr)
+            req_l += gp * (ul - keep * nl)
+            req_r += gp * (ur - keep * nr)
             dis_l += gp * d_l
             dis_r += gp * d_r
             gain_j -= (gp - self._g_phi) * v
@@ -402,12 +401,13 @@ class SafetyLayer:
         tr = lim if tr > lim else (-lim if tr < -lim else tr)
 
         why = tank.account(dt, (tl - pas_l) * dtheta_l, (tr - pas_r) * dtheta_r,
-                           -dis_l * dtheta_l, -dis_r * dtheta_r, gain_j)
+                           -(dis_l * dtheta_l + dis_r * dtheta_r), gain_j)
         if why is not None:
             if why == "empty":
                 self.trip(FaultKind.PASSIVITY, (
-                    f"energy tank empty and the command still injects (levels "
-                    f"{tank.level_l:.3f}/{tank.level_r:.3f} J of {tank.capacity_j:g} J; "
+                    f"energy tank empty and the command still injects (level "
+                    f"{tank.level_j:.3f} J of {tank.capacity_j:g} J; non-passive energy so far "
+                    f"{tank.np_l_j:+.2f}/{tank.np_r_j:+.2f} J left/right; "
                     f"tau=({tl:.2f}, {tr:.2f}) N·m, saturation {self.saturation:.3f})"))
             else:
                 self.trip(FaultKind.NAN, f"energy tank booking not finite (rates "

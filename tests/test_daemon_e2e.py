@@ -391,8 +391,8 @@ def test_mode_and_loa_changes_ramp_without_a_step(clean):
     # PHI alone here: tau = LOA * mass * (u - (1 - fade) * leak), the energy tank's fade
     # taking out part of the leak terms' share (fade = 1 while the tank is above fade start)
     leak_l, leak_r = _leak(phi, col, clean_ticks)
+    fade = col["tank_fade"][clean_ticks]
     for side, leak in (("l", leak_l), ("r", leak_r)):
-        fade = col[f"fade_{side}"][clean_ticks]
         u = col[f"u_{side}"][clean_ticks] - (1.0 - fade) * leak
         want = col["loa"][clean_ticks] * mass * u
         assert np.allclose(col[f"tau_cmd_{side}"][clean_ticks], want, atol=2e-3, rtol=1e-4)

@@ -23,7 +23,8 @@ FIELDS: tuple[str, ...] = (
     "loa",                     # level of assistance actually applied, fraction 0..1
     "flags",                   # bit field of safety/sensor flags (daemon-defined)
     "overruns",                # loop overruns so far
-    "tank_l_j", "tank_r_j",    # energy tank levels per hip after the tick, J (movexd/passivity.py)
-    "fade_l", "fade_r",        # leak-share factor per hip in this tick's command, 0..1 (1: all)
+    "tank_j",                  # energy tank level after the tick, J (movexd/passivity.py)
+    "tank_fade",               # leak-share factor in this tick's command, 0..1 (1: all of it)
+    "np_l_j", "np_r_j",        # non-passive energy delivered so far this session per hip, J
 )
 INDEX = {name: i for i, name in enumerate(FIELDS)}

@@ -210,8 +210,8 @@ def markdown_table(summaries: dict[str, dict[str, dict[str, float]]], note: str)
         cells = [f + (f" (paper: {row})" if row and row != f else "")]
         for key, i in (("sim", 0), ("vaf", 2)):
             for m in modes:
-                s = summaries[m].get(f)
-                cells.append(_fmt(s[f"{key}_mean"], s[f"{key}_sd"]) if s else "-")
+                got = summaries[m].get(f)
+                cells.append(_fmt(got[f"{key}_mean"], got[f"{key}_sd"]) if got else "-")
                 if row:
                     pv = paper.TABLE1[row][m]
                     cells.append(_fmt(pv[i], pv[i + 1]))

@@ -556,14 +556,14 @@ def load_locohub(path: str) -> tuple[list[GaitCycle], SourceInfo]:
         per_task.setdefault((s, tid), []).append(rec)
         fam[(s, tid)] = LOCOHUB_FAMILY.get(text["task"][int(idx[0])], text["task"][int(idx[0])])
     means: dict[tuple[str, str], dict[str, np.ndarray]] = {}
-    for key, recs in per_task.items():
+    for st_key, recs in per_task.items():
         ns = {len(r["hip_r"]) for r in recs}
         if len(ns) != 1:
-            raise DataError(source, f"{key[0]}/{key[1]}: strides have different sample counts "
-                            f"{ns}")
+            raise DataError(source, f"{st_key[0]}/{st_key[1]}: strides have different sample "
+                            f"counts {ns}")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # an all-missing sample stays NaN
-            means[key] = {k: np.nanmean([r[k] for r in recs], axis=0) for k in recs[0]}
+            means[st_key] = {k: np.nanmean([r[k] for r in recs], axis=0) for k in recs[0]}
     cycles = []
     for (s, tid), m in means.items():
         end = has_end[(s, tid)]

@@ -348,7 +348,8 @@ class CVResult:
     config: FitConfig | None  # None for nested CV: each fold chose its own
     holdout: str
     folds: list[str]
-    per_task: dict[str, dict[str, list[float]]]  # task -> {"sim": [...per fold], "vaf": [...]}
+    # task -> {"sim": [...per fold], "vaf": [...], "folds": [fold key of each entry]}
+    per_task: dict[str, dict[str, list]]
     trained_tasks: list[str]
     seconds: float
     n_fits: int = 0
@@ -362,7 +363,7 @@ class CVResult:
             out[key]["n_folds"] = len(m["sim"])
         return out
 
-    def by_family(self) -> dict[str, dict[str, list[float]]]:
+    def by_family(self) -> dict[str, dict[str, list]]:
         """Per family, per fold: the mean over the family's tasks held out in that fold."""
         fam_of = self.extra["family_of"]
         fams: dict[str, dict[str, dict[str, list[float]]]] = {}
@@ -372,7 +373,7 @@ class CVResult:
             for k in ("sim", "vaf"):
                 for fold, v in zip(m["folds"], m[k], strict=True):
                     per[k].setdefault(fold, []).append(v)
-        out = {}
+        out: dict[str, dict[str, list]] = {}
         for f in sorted(fams, key=_family_rank):
             folds = sorted(fams[f]["sim"], key=self.folds.index)
             out[f] = {"sim": [float(np.mean(fams[f]["sim"][k])) for k in folds],
@@ -544,11 +545,11 @@ class Study:
                          f"{best['score_mean']:.2f} at lam {best['lam']:.1e}")
         chosen, rule = _choose(table, basis_sets, len(keys), targets)
         fo = None if chosen["train_families"] == "all" else tuple(chosen["train_families"])
-        best = replace(base, lam=chosen["lam"], weighting=chosen["weighting"],
-                       stairs_weight=chosen["stairs_weight"], train_families=fo,
-                       basis=chosen["basis"])
-        cv = results[(best.basis, best.weighting, best.stairs_weight, fo, best.lam)]
-        return Selection(best, cv, table, rule, time.perf_counter() - t0, self.n_fits - n0)
+        cfg = replace(base, lam=chosen["lam"], weighting=chosen["weighting"],
+                      stairs_weight=chosen["stairs_weight"], train_families=fo,
+                      basis=chosen["basis"])
+        cv = results[(cfg.basis, cfg.weighting, cfg.stairs_weight, fo, cfg.lam)]
+        return Selection(cfg, cv, table, rule, time.perf_counter() - t0, self.n_fits - n0)
 
     def nested(self, progress: Callable[[str], None] | None = None, **select_kw) -> NestedCV:
         """Nested leave-one-out: per outer fold, the configuration is selected by leave-one-out

@@ -139,7 +139,8 @@ def data_cycle_energy(spec: ControllerSpec, cycles: Sequence[GaitCycle]) -> dict
 
 
 def loop_energies(spec: ControllerSpec, loops: Sequence[Loop]) -> dict:
-    totals, by = [], {k: [] for k in CLASSES}
+    totals: list[float] = []
+    by: dict[str, list[float]] = {k: [] for k in CLASSES}
     for lp in loops:
         t = np.arange(LOOP_SAMPLES) * lp.period_s / LOOP_SAMPLES
         e = class_energy(spec, lp.sample(t), lp.period_s / LOOP_SAMPLES)
@@ -178,8 +179,8 @@ def _run_closed(ev, mode: Mode, xs: Sequence[np.ndarray], cfg: Config, loa: floa
     first_period_j = first_take_j = None
     settled = False
     while ticks * TICK_S < MAX_LOOP_S and layer.fault is None and not settled:
-        takes_before = tank.drawn_l + tank.drawn_r - tank.refilled_l - tank.refilled_r
-        level_before = tank.level_l + tank.level_r
+        takes_before = tank.drawn_j - tank.refilled_j
+        level_before = tank.level_j
         delivered = 0.0
         for i in range(n):
             tl, tr, dl, dr, ph, dph = (c[i] for c in cols)
@@ -192,19 +193,19 @@ def _run_closed(ev, mode: Mode, xs: Sequence[np.ndarray], cfg: Config, loa: floa
         delivered_total += delivered
         if layer.fault is not None:
             break  # a partial period: its lossless part need not come back to zero
-        takes = tank.drawn_l + tank.drawn_r - tank.refilled_l - tank.refilled_r - takes_before
+        takes = tank.drawn_j - tank.refilled_j - takes_before
         unaccounted += delivered - takes
         if first_period_j is None:
             first_period_j, first_take_j = delivered, takes
         periods += 1
-        settled = periods >= 2 and abs(tank.level_l + tank.level_r - level_before) < \
+        settled = periods >= 2 and abs(tank.level_j - level_before) < \
             1e-3 * tank.capacity_j
     return {"delivered_j": delivered_total, "unaccounted_j": unaccounted,
             "first_period_j": first_period_j, "first_period_tank_j": first_take_j,
             "fault": None if layer.fault is None else layer.fault.kind.value,
             "periods": periods, "seconds": ticks * TICK_S,
             "saturated_fraction": saturated / max(ticks, 1),
-            "end_fade": min(tank.fade_l, tank.fade_r), "capacity_j": tank.capacity_j}
+            "end_fade": tank.fade, "capacity_j": tank.capacity_j}
 
 
 def _gains(cfg: Config, loa_mass_kg: float) -> tuple[float, float]:
@@ -224,7 +225,7 @@ def _summary(rows: list[dict], loa_mass_kg: float, loa: float, mass: float, cfg:
     return {"loa_mass_kg": loa_mass_kg, "loa": loa, "body_mass_kg": mass,
             "torque_limit_nm": cfg.limits.torque_limit_nm, "n": len(rows),
             "worst_j": float(d.max()), "mean_j": float(d.mean()),
-            "tank_capacity_j": 2.0 * cap, "tank_capacity_per_hip_j": cap,
+            "tank_capacity_j": cap,
             "worst_unaccounted_j": float(np.abs(un).max()),
             "worst_unaccounted_j_per_kg": float(np.abs(un).max()) / loa_mass_kg,
             "saturated_fraction": float(np.mean([r["saturated_fraction"] for r in rows])),
@@ -334,13 +335,13 @@ def render(rep: dict) -> str:
     lines.append(f"through the safety layer at LOA x mass {s['loa_mass_kg']:g} kg (torque limit "
                  f"{s['torque_limit_nm']:g} N*m, saturated {100 * s['saturated_fraction']:.0f} % "
                  f"of ticks), n={s['n']}: worst delivered {s['worst_j']:+.3f} J, mean "
-                 f"{s['mean_j']:+.3f} J; tanks {s['tank_capacity_j']:g} J "
-                 f"({s['tank_capacity_per_hip_j']:g} per hip); not accounted by the tanks "
+                 f"{s['mean_j']:+.3f} J; tank {s['tank_capacity_j']:g} J; not accounted by the "
+                 "tank "
                  f"{s['worst_unaccounted_j']:.2e} J; passivity faults {s['passivity_faults']}, "
                  f"faded out {s['faded_out']}")
     for task, d in s.get("data_cycles", {}).items():
         lines.append(f"  {task} walked on (n={d['n']}): {d['stride_j_mean']:+.2f} J per stride "
-                     f"delivered, {d['stride_tank_j_mean']:+.2f} J per stride from the tanks; "
+                     f"delivered, {d['stride_tank_j_mean']:+.2f} J per stride from the tank; "
                      f"faded out {d['faded_out']}, passivity faults {d['passivity_faults']} "
                      f"within {d['seconds_mean']:.0f} s")
     return "\n".join(lines)

@@ -170,7 +170,7 @@ def clarabel(G: np.ndarray, c: np.ndarray, bb: float, lam: float, nonpos: np.nda
         rows.append(eye[:w][nonpos])  # x+ = 0 where x <= 0 is required
         rhs.append(np.zeros(int(nonpos.sum())))
     m = 0 if C is None else C.shape[0]
-    if m:
+    if C is not None and m:
         rows.append(np.hstack([C, -C]))
         rhs.append(np.zeros(m))
     A = sparse.csc_matrix(np.vstack(rows))
