@@ -54,6 +54,15 @@ limits:                      # applied in one place (movexd/safety.py), after th
   max_velocity_rad_s: 12.0   # 0.5..50: faster (an encoder jump) is a fault
   stale_joint_ms: 10.0       # 1..100, at least two periods: older joint state is a fault
 
+passivity:                   # the energy tank (movexd/passivity.py, docs/controller.md "Energy tank")
+  tank_capacity_j: 40.0      # 0.1..1000 J, both hips: the most energy the parts of the command
+                             # without a passivity proof (leak terms, saturation, slew, LOA/mode
+                             # ramps) may deliver beyond what they take back. Full at arming;
+                             # refilled only by energy taken out of the wearer
+  fade_start_percent: 50     # 1..100: below this level the leak terms' share fades (smoothly)
+  reserve_percent: 10        # 0..fade_start: at and below this level the leak share is zero; an
+                             # empty tank while the command still injects is a `passivity` fault
+
 ramps:                       # the wearer never feels a step
   loa_rate_percent_per_s: 20 # 1..100: LOA follows its set point at this rate (0 -> 60 % in 3 s)
   mode_crossfade_s: 1.0      # 0.05..10: a mode change cross-fades the controller outputs this long

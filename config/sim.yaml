@@ -31,6 +31,11 @@ limits:
   loa_max_percent: 60
   stale_joint_ms: 30.0       # see imu.stale_ms: sim threads can lag on a loaded VM
 
+passivity:                   # the energy tank (see config/movexd.yaml)
+  tank_capacity_j: 40.0
+  fade_start_percent: 50
+  reserve_percent: 10
+
 ramps:
   loa_rate_percent_per_s: 20
   mode_crossfade_s: 1.0

@@ -1,8 +1,9 @@
 """Per-tick cost of the controller evaluation, both hips: python -m movexd.controller.bench
 
-Prints median and p99 in microseconds for the shipped WOP and PHI controllers, compiled (the
-daemon path) and vectorised numpy on a single sample (for comparison). Figures only; nothing is
-asserted.
+Prints median and p99 in microseconds for the shipped WOP and PHI controllers: the compiled
+evaluator the daemon calls (u and its passivity split), the plain u-only evaluator it replaced
+(baseline, same run), vectorised numpy on a single sample, and the safety layer's step with its
+energy tank fed by that evaluator. Figures only; nothing is asserted.
 """
 
 from __future__ import annotations
@@ -13,7 +14,10 @@ import time
 from pathlib import Path
 
 from firmware_protocol.sim.gait import FourierGait
+from movexd.config import Config
+from movexd.controller.compile import build_evaluator
 from movexd.controller.files import load_controller
+from movexd.safety import NO_OUTPUT, Mode, SafetyLayer
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "config" / "controllers"
 
@@ -47,19 +51,41 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(500):
         g = gait.sample(i * 0.0021)
         states.append((g.theta_l, g.theta_r, g.dtheta_l, g.dtheta_r, g.phi, g.dphi))
-    print(f"{'controller':<10} {'path':<12} {'terms':>5} {'median us':>10} {'p99 us':>8}")
+    print(f"{'controller':<10} {'path':<22} {'terms':>5} {'median us':>10} {'p99 us':>8}")
+    cfg = Config()
     for mode in ("wop", "phi"):
         spec = load_controller(Path(args.dir) / f"{mode}.yaml")
         compiled = spec.compile()
+        plain = build_evaluator(spec.nonzero, split=False)
+        base, _ = _stats(_time_calls(plain, states, args.repeat))
+        print(f"{mode:<10} {'compiled u only (old)':<22} {len(spec.nonzero):>5} {base:>10.2f}")
         med, p99 = _stats(_time_calls(compiled, states, args.repeat))
-        print(f"{mode:<10} {'compiled':<12} {len(spec.nonzero):>5} {med:>10.2f} {p99:>8.2f}")
+        print(f"{mode:<10} {'compiled with split':<22} {len(spec.nonzero):>5} {med:>10.2f} "
+              f"{p99:>8.2f}  (x{med / base:.2f})")
+        layer = SafetyLayer(cfg.limits, cfg.ramps, 75.0, passivity=cfg.passivity)
+        layer.loa = layer.loa_target = 0.35
+        layer.arm()
+        m = Mode.PHI if mode == "phi" else Mode.WOP
+        layer.request_mode(m)
+        layer.w_wop, layer.w_phi = (0.0, 1.0) if m is Mode.PHI else (1.0, 0.0)
+        layer.tank.capacity_j = layer.tank.level_j = 1e12  # the bench never empties it
+
+        def tick(*s, _ev=compiled, _layer=layer, _phi=m is Mode.PHI):
+            o = _ev(*s)
+            if _phi:
+                return _layer.step(0.002, NO_OUTPUT, o, s[2], s[3])
+            return _layer.step(0.002, o, NO_OUTPUT, s[2], s[3])
+
+        med, p99 = _stats(_time_calls(tick, states, args.repeat))
+        print(f"{mode:<10} {'evaluate + safety step':<22} {len(spec.nonzero):>5} {med:>10.2f} "
+              f"{p99:>8.2f}")
 
         def vectorised(*s, _spec=spec):
             u_l, u_r = _spec.evaluate_many(*s)
             return float(u_l[0]), float(u_r[0])
 
         med, p99 = _stats(_time_calls(vectorised, states, max(200, args.repeat // 20), batch=5))
-        print(f"{mode:<10} {'vectorised':<12} {len(spec.coefficients):>5} {med:>10.2f} "
+        print(f"{mode:<10} {'vectorised':<22} {len(spec.coefficients):>5} {med:>10.2f} "
               f"{p99:>8.2f}")
     print("(each sample = mean of a batch of back-to-back calls; both hips per call)")
     return 0
