@@ -26,9 +26,9 @@ terms:
   q_sq: -0.02575808154439683
 provenance:
   tool: movex-fit 0.1.0
-  git_commit: 76a89f9b297b0915086d2039d19fdf1e632e9a90-dirty
+  git_commit: 0cae18c0ce5c33f51872588208e142b49cff3fdc
   basis_version: 2
-  created: '2026-12-15T12:28:27+00:00'
+  created: '2026-12-15T12:43:38+00:00'
   command: movex-fit fit --data locohub:<gt21_level_walking.csv> locohub:<gt21_stair_ascent.csv> locohub:<gt21_stair_descent.csv>
     locohub:<gt21_incline_walking.csv> locohub:<gt21_decline_walking.csv> --mode phi --out phi.yaml --holdout
     subject --lam cv --solver auto --energy none --try-train bovi2011:<bovi2011>
@@ -178,7 +178,7 @@ provenance:
     cycles: 64
   nonzero_terms: 13
   fit_seconds: 0.003
-  cv_seconds: 56.999
+  cv_seconds: 48.041
   cv:
     holdout: subject
     folds:
@@ -342,7 +342,7 @@ provenance:
     - 0.31622776601683794
     - 1.0
     fits: 1440
-    seconds: 4.623
+    seconds: 4.742
     table:
     - basis: base
       weighting: per-cycle

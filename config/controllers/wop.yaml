@@ -21,9 +21,9 @@ terms:
   g_mix: 0.18496067833845087
 provenance:
   tool: movex-fit 0.1.0
-  git_commit: 76a89f9b297b0915086d2039d19fdf1e632e9a90
+  git_commit: 0cae18c0ce5c33f51872588208e142b49cff3fdc
   basis_version: 2
-  created: '2026-12-15T12:27:24+00:00'
+  created: '2026-12-15T12:42:45+00:00'
   command: movex-fit fit --data locohub:<gt21_level_walking.csv> locohub:<gt21_stair_ascent.csv> locohub:<gt21_stair_descent.csv>
     locohub:<gt21_incline_walking.csv> locohub:<gt21_decline_walking.csv> --mode wop --out wop.yaml --holdout
     subject --lam cv --solver auto --energy none --try-train bovi2011:<bovi2011>
@@ -152,8 +152,8 @@ provenance:
     rows: 16020
     cycles: 68
   nonzero_terms: 8
-  fit_seconds: 0.002
-  cv_seconds: 39.109
+  fit_seconds: 0.001
+  cv_seconds: 15.046
   cv:
     holdout: subject
     folds:
@@ -316,7 +316,7 @@ provenance:
     - 0.31622776601683794
     - 1.0
     fits: 720
-    seconds: 2.066
+    seconds: 1.576
     table:
     - basis: base
       weighting: per-cycle
