@@ -361,7 +361,7 @@ class SafetyLayer:
         gw = mass_loa * self.w_wop
         gp = mass_loa * self.w_phi
         req_l = req_r = pas_l = pas_r = dis_l = dis_r = 0.0
-        gain_j = 0.0
+        stored_j = 0.0
         if self.w_wop > 0.0 or self._g_wop > 0.0:
             ul, ur, nl, nr, d_l, d_r, v = wop
             if not _isfinite(ul + ur + nl + nr + d_l + d_r + v):
@@ -373,7 +373,7 @@ class SafetyLayer:
             req_r += gw * (ur - keep * nr)
             dis_l += gw * d_l
             dis_r += gw * d_r
-            gain_j -= (gw - self._g_wop) * v
+            stored_j += gw * v
         if self.w_phi > 0.0 or self._g_phi > 0.0:
             ul, ur, nl, nr, d_l, d_r, v = phi
             if not _isfinite(ul + ur + nl + nr + d_l + d_r + v):
@@ -385,7 +385,7 @@ class SafetyLayer:
             req_r += gp * (ur - keep * nr)
             dis_l += gp * d_l
             dis_r += gp * d_r
-            gain_j -= (gp - self._g_phi) * v
+            stored_j += gp * v
         if not (_isfinite(req_l) and _isfinite(req_r)):
             self.trip(FaultKind.NAN, f"torque request not finite: ({req_l!r}, {req_r!r})")
             return 0.0, 0.0
@@ -400,13 +400,15 @@ class SafetyLayer:
         tl = lim if tl > lim else (-lim if tl < -lim else tl)
         tr = lim if tr > lim else (-lim if tr < -lim else tr)
 
-        why = tank.account(dt, (tl - pas_l) * dtheta_l, (tr - pas_r) * dtheta_r,
-                           -(dis_l * dtheta_l + dis_r * dtheta_r), gain_j)
+        diss_w = -(dis_l * dtheta_l + dis_r * dtheta_r)
+        why = tank.account(dt, (tl - pas_l) * dtheta_l, (tr - pas_r) * dtheta_r, diss_w,
+                           (pas_l - dis_l) * dtheta_l + (pas_r - dis_r) * dtheta_r, stored_j)
         if why is not None:
             if why == "empty":
                 self.trip(FaultKind.PASSIVITY, (
                     f"energy tank empty and the command still injects (level "
-                    f"{tank.level_j:.3f} J of {tank.capacity_j:g} J; non-passive energy so far "
+                    f"{tank.level_j:.3f} J of {tank.capacity_j:g} J, "
+                    f"{tank.available_j:.3f} J available; non-passive energy so far "
                     f"{tank.np_l_j:+.2f}/{tank.np_r_j:+.2f} J left/right; "
                     f"tau=({tl:.2f}, {tr:.2f}) N·m, saturation {self.saturation:.3f})"))
             else:

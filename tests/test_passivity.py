@@ -94,12 +94,15 @@ def test_conservative_controller_draws_nothing_unsaturated_and_is_booked_when_sa
     ev = spec.compile()
     layer = _layer(Mode.WOP, loa=0.2, mass=50.0)  # gain 10 kg: unsaturated
     _fade_in(layer, Mode.WOP, ev(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-    rec = _run(layer, Mode.WOP, ev, 2.0)  # two whole periods
     tank = layer.tank
+    _run(layer, Mode.WOP, ev, 1.0)
+    r1 = tank.residual_j
+    rec = _run(layer, Mode.WOP, ev, 2.0, t0=1.0)  # two more whole periods
     assert layer.saturation == 1.0
     assert abs(rec[:, 2].sum() * DT) < 1e-9  # a spring gives back what it took
     assert tank.level_j == pytest.approx(TANK.tank_capacity_j, abs=1e-12)
-    assert tank.drawn_j == pytest.approx(tank.refilled_j, abs=1e-9)  # what it lent came back
+    assert tank.drawn_j == tank.refilled_j == 0.0  # a spring: nothing for the tank
+    assert abs(tank.residual_j - r1) < 1e-9  # and its ledger closes over whole periods
     # the same spring saturated on a loop that encloses area (right hip a quarter behind):
     # the safety layer's scaling does work the spring does not, and the tanks book it; what
     # they do not book is the spring's part (zero per period)
@@ -108,12 +111,13 @@ def test_conservative_controller_draws_nothing_unsaturated_and_is_booked_when_sa
                    tank=PassivityConfig(tank_capacity_j=1000.0, fade_start=0.5, reserve=0.1))
     _fade_in(layer, Mode.WOP, ev(0.0, _swing(0.0, **SKEW)[1], 0.0, 0.0, 0.0, 0.0))
     t = layer.tank
-    before = t.drawn_j - t.refilled_j
+    before = t.drawn_j - t.refilled_j + t.residual_j + t.stored_j
     rec = _run(layer, Mode.WOP, ev, 3.0, **SKEW)
-    booked = t.drawn_j - t.refilled_j - before
+    booked = t.drawn_j - t.refilled_j + t.residual_j + t.stored_j - before
     delivered = rec[:, 2].sum() * DT
     assert np.mean(np.abs(rec[:, 0]) >= 2.0 - 1e-9) > 0.3  # saturated a third of the time
-    assert abs(booked) > 1e-3 and delivered == pytest.approx(booked, abs=1e-9)
+    assert delivered == pytest.approx(booked, abs=1e-9)  # every joule is in the books
+    assert t.drawn_j - t.refilled_j > 0.5  # and the saturation's part is in the tank's
 
 
 def test_empty_tank_with_persisting_injection_latches_a_passivity_fault():
@@ -162,43 +166,57 @@ def test_gain_changes_are_booked_with_the_stored_energy():
     _fade_in(layer, Mode.WOP, ev(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
     layer.request_loa(0.5)
     t = layer.tank
-    start = t.drawn_j - t.refilled_j
-    g0 = layer.loa * layer.body_mass_kg
-    th0 = _swing(0.0)
+    start = t.drawn_j - t.refilled_j + t.residual_j + t.stored_j
+    res0 = t.residual_j
     delivered = 0.0
     n = round(2.0 / DT)  # LOA ramps 0.1 -> 0.5 in 2 s while swinging
     for i in range(n):
         tl, tr, dl, dr = _swing(i * DT)
         tau = layer.step(DT, ev(tl, tr, dl, dr, 0.0, 0.0), NO_OUTPUT, dl, dr)
         delivered += (tau[0] * dl + tau[1] * dr) * DT
-    th1 = _swing(n * DT)
-    g1 = layer.loa * layer.body_mass_kg
-    booked = t.drawn_j - t.refilled_j - start
-
-    def phi(x):
-        return -0.5 * (x[0] ** 2 + x[1] ** 2)
-    # rectangle-rule bookkeeping: exact up to the discretisation of the path (O(dt))
-    assert delivered == pytest.approx(g1 * phi(th1) - g0 * phi(th0) + booked, abs=2e-2)
-    assert abs(booked) > 0.1  # the ramp did change the stored energy
+    booked = t.drawn_j - t.refilled_j + t.residual_j + t.stored_j - start
+    # exact, tick by tick: what the command delivered is the change of what the spring holds
+    # plus what the books hold
+    assert delivered == pytest.approx(booked, abs=1e-9)
+    # the ramp is booked in the lossless ledger: -integral(dg * Phi), here a debit (the gain
+    # rose while the spring was deflected: it now holds more it could give back)
+    g = [0.1 * 75 + 0.2 * 75 * DT * k for k in range(n)]
+    phi = [-0.5 * (_swing(k * DT)[0] ** 2 + _swing(k * DT)[1] ** 2) for k in range(n)]
+    expect = -sum((g[k] - g[k - 1]) * phi[k] for k in range(1, n))
+    assert t.residual_j - res0 == pytest.approx(expect, rel=0.02) and expect > 0.5
 
 
 def test_tank_arithmetic():
     t = EnergyTank(10.0, 0.5, 0.1)
     assert (t.fade_at(10.0), t.fade_at(5.0), t.fade_at(3.0), t.fade_at(1.0), t.fade_at(0.0)) == (
         1.0, 1.0, 0.5, 0.0, 0.0)
-    assert t.account(0.01, 100.0, 0.0, 0.0, 0.0) is None  # 1 J through the left hip
+    # account(dt, P_np left, P_np right, damping power, lossless power, S)
+    assert t.account(0.01, 100.0, 0.0, 0.0, 0.0, 0.0) is None  # 1 J through the left hip
     assert t.level_j == pytest.approx(9.0) and t.np_l_j == pytest.approx(1.0) and t.np_r_j == 0
-    assert t.account(0.01, 0.0, 0.0, 0.0, 4.0) is None  # a gain change: 4 J
-    assert t.level_j == pytest.approx(5.0) and t.fade == 1.0
-    assert t.account(0.01, 0.0, 0.0, 200.0, 0.0) is None  # damping absorbed 2 J: refill
-    assert t.level_j == pytest.approx(7.0) and t.refilled_j == pytest.approx(2.0)
-    assert t.account(0.01, 0.0, -1000.0, 0.0, 0.0) is None  # refill, up to the cap
+    # the lossless part delivering 4 J that its potential did not hold (a gain change): the
+    # lossless ledger, not the tank, and the budget shrinks by as much
+    assert t.account(0.01, 0.0, 0.0, 0.0, 400.0, 0.0) is None
+    assert t.level_j == pytest.approx(9.0) and t.available_j == pytest.approx(5.0)
+    assert t.fade == 1.0
+    assert t.account(0.01, 0.0, 0.0, 0.0, -400.0, 0.0) is None  # and 4 J back
+    assert t.available_j == pytest.approx(9.0)
+    assert t.account(0.01, 0.0, 0.0, 200.0, 0.0, 0.0) is None  # damping absorbed 2 J: refill
+    assert t.level_j == pytest.approx(10.0) and t.refilled_j == pytest.approx(2.0)
+    assert t.account(0.01, 0.0, -1000.0, 0.0, 0.0, 0.0) is None  # refill, up to the cap
     assert t.level_j == 10.0
-    assert t.account(1.0, 7.5, 3.0, 0.0, 0.0) == "empty"  # would go below zero
+    assert t.account(1.0, 7.5, 3.0, 0.0, 0.0, 0.0) == "empty"  # would go below zero
     assert t.level_j == 10.0  # left as it was
-    assert t.account(0.01, math.nan, 0.0, 0.0, 0.0) == "not finite"
-    assert t.account(0.01, 350.0, 350.0, 0.0, 0.0) is None  # 7 J: down to 3 J, half faded
+    assert t.account(0.01, math.nan, 0.0, 0.0, 0.0, 0.0) == "not finite"
+    assert t.account(0.01, 350.0, 350.0, 0.0, 0.0, 0.0) is None  # 7 J: down to 3 J
     assert t.fade == pytest.approx(0.5)
+    # the conservative part moving up its potential by 2 J (it gives what S says): no draw,
+    # but 2 J are held back from the budget
+    assert t.account(0.01, 0.0, 0.0, 0.0, 200.0, 2.0) is None
+    assert t.level_j == pytest.approx(3.0) and t.available_j == pytest.approx(1.0)
+    assert t.fade == 0.0 and t.residual_j == pytest.approx(0.0)
+    assert t.account(0.01, 0.0, 0.0, 0.0, 150.0, 3.5) == "empty"  # more than is left
+    assert t.account(0.01, 0.0, 0.0, 0.0, -700.0, -5.0) is None  # back below standing
+    assert t.level_j == pytest.approx(3.0) and t.available_j == pytest.approx(3.0)
     with pytest.raises(ValueError, match="reserve"):
         EnergyTank(10.0, 0.1, 0.5)
 
@@ -246,6 +264,9 @@ def test_shipped_wop_through_the_safety_layer_saturated():
     cfg = parse_config({})
     r = P.through_safety(spec, P.adversarial_loops(1000, 2023)[:60], cfg, 60.0)
     assert r["saturated_fraction"] > 0.2
+    # the lossless part: no net energy over a whole period through the safety layer
+    assert r["worst_lossless_j_per_kg"] <= 1e-6
+    # every joule the command delivered is in the books, and never more than the capacity
     assert r["worst_unaccounted_j_per_kg"] <= 1e-6
     assert r["worst_j"] <= r["tank_capacity_j"]
 

@@ -178,8 +178,10 @@ def _run_closed(ev, mode: Mode, xs: Sequence[np.ndarray], cfg: Config, loa: floa
     saturated = ticks = periods = 0
     first_period_j = first_take_j = None
     settled = False
+    residual_after_first = None
     while ticks * TICK_S < MAX_LOOP_S and layer.fault is None and not settled:
-        takes_before = tank.drawn_j - tank.refilled_j
+        books_before = tank.drawn_j - tank.refilled_j + tank.residual_j + tank.stored_j
+        tank_before = tank.drawn_j - tank.refilled_j
         level_before = tank.level_j
         delivered = 0.0
         for i in range(n):
@@ -192,15 +194,21 @@ def _run_closed(ev, mode: Mode, xs: Sequence[np.ndarray], cfg: Config, loa: floa
             ticks += 1
         delivered_total += delivered
         if layer.fault is not None:
-            break  # a partial period: its lossless part need not come back to zero
-        takes = tank.drawn_j - tank.refilled_j - takes_before
-        unaccounted += delivered - takes
+            break  # a partial period
+        books = tank.drawn_j - tank.refilled_j + tank.residual_j + tank.stored_j - books_before
+        unaccounted += delivered - books
         if first_period_j is None:
-            first_period_j, first_take_j = delivered, takes
+            first_period_j = delivered
+            first_take_j = tank.drawn_j - tank.refilled_j - tank_before
+            residual_after_first = tank.residual_j
         periods += 1
         settled = periods >= 2 and abs(tank.level_j - level_before) < \
             1e-3 * tank.capacity_j
+    # the lossless part's ledger over whole periods at constant gain (same phase at both ends)
+    lossless_j = 0.0 if residual_after_first is None or periods < 2 else \
+        tank.residual_j - residual_after_first
     return {"delivered_j": delivered_total, "unaccounted_j": unaccounted,
+            "lossless_j": lossless_j,
             "first_period_j": first_period_j, "first_period_tank_j": first_take_j,
             "fault": None if layer.fault is None else layer.fault.kind.value,
             "periods": periods, "seconds": ticks * TICK_S,
@@ -228,6 +236,8 @@ def _summary(rows: list[dict], loa_mass_kg: float, loa: float, mass: float, cfg:
             "tank_capacity_j": cap,
             "worst_unaccounted_j": float(np.abs(un).max()),
             "worst_unaccounted_j_per_kg": float(np.abs(un).max()) / loa_mass_kg,
+            "worst_lossless_j_per_kg": float(max(abs(r["lossless_j"]) for r in rows))
+            / loa_mass_kg,
             "saturated_fraction": float(np.mean([r["saturated_fraction"] for r in rows])),
             "passivity_faults": sum(r["fault"] == FaultKind.PASSIVITY.value for r in rows),
             "other_faults": sum(r["fault"] not in (None, FaultKind.PASSIVITY.value)
@@ -337,7 +347,9 @@ def render(rep: dict) -> str:
                  f"of ticks), n={s['n']}: worst delivered {s['worst_j']:+.3f} J, mean "
                  f"{s['mean_j']:+.3f} J; tank {s['tank_capacity_j']:g} J; not accounted by the "
                  "tank "
-                 f"{s['worst_unaccounted_j']:.2e} J; passivity faults {s['passivity_faults']}, "
+                 f"{s['worst_unaccounted_j']:.2e} J; lossless part per whole period "
+                 f"{s['worst_lossless_j_per_kg']:.1e} J/kg; passivity faults "
+                 f"{s['passivity_faults']}, "
                  f"faded out {s['faded_out']}")
     for task, d in s.get("data_cycles", {}).items():
         lines.append(f"  {task} walked on (n={d['n']}): {d['stride_j_mean']:+.2f} J per stride "
