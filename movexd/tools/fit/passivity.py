@@ -178,7 +178,7 @@ def _run_closed(ev, mode: Mode, xs: Sequence[np.ndarray], cfg: Config, loa: floa
     saturated = ticks = periods = 0
     first_period_j = first_take_j = None
     settled = False
-    residual_after_first = None
+    residual_after_first = residual_last = None
     while ticks * TICK_S < MAX_LOOP_S and layer.fault is None and not settled:
         books_before = tank.drawn_j - tank.refilled_j + tank.residual_j + tank.stored_j
         tank_before = tank.drawn_j - tank.refilled_j
@@ -202,11 +202,13 @@ def _run_closed(ev, mode: Mode, xs: Sequence[np.ndarray], cfg: Config, loa: floa
             first_take_j = tank.drawn_j - tank.refilled_j - tank_before
             residual_after_first = tank.residual_j
         periods += 1
+        residual_last = tank.residual_j
         settled = periods >= 2 and abs(tank.level_j - level_before) < \
             1e-3 * tank.capacity_j
     # the lossless part's ledger over whole periods at constant gain (same phase at both ends)
-    lossless_j = 0.0 if residual_after_first is None or periods < 2 else \
-        tank.residual_j - residual_after_first
+    lossless_j = 0.0
+    if residual_after_first is not None and residual_last is not None and periods >= 2:
+        lossless_j = residual_last - residual_after_first
     return {"delivered_j": delivered_total, "unaccounted_j": unaccounted,
             "lossless_j": lossless_j,
             "first_period_j": first_period_j, "first_period_tank_j": first_take_j,
