@@ -362,30 +362,21 @@ class SafetyLayer:
         gp = mass_loa * self.w_phi
         req_l = req_r = pas_l = pas_r = dis_l = dis_r = 0.0
         stored_j = 0.0
-        if self.w_wop > 0.0 or self._g_wop > 0.0:
-            ul, ur, nl, nr, d_l, d_r, v = wop
+        for name, used, g, out in (("WOP", self.w_wop > 0.0 or self._g_wop > 0.0, gw, wop),
+                                   ("PHI", self.w_phi > 0.0 or self._g_phi > 0.0, gp, phi)):
+            if not used:
+                continue
+            ul, ur, nl, nr, d_l, d_r, v = out
             if not _isfinite(ul + ur + nl + nr + d_l + d_r + v):
-                self.trip(FaultKind.NAN, f"WOP controller output not finite: {wop!r}")
+                self.trip(FaultKind.NAN, f"{name} controller output not finite: {out!r}")
                 return 0.0, 0.0
-            pas_l += gw * (ul - nl)
-            pas_r += gw * (ur - nr)
-            req_l += gw * (ul - keep * nl)
-            req_r += gw * (ur - keep * nr)
-            dis_l += gw * d_l
-            dis_r += gw * d_r
-            stored_j += gw * v
-        if self.w_phi > 0.0 or self._g_phi > 0.0:
-            ul, ur, nl, nr, d_l, d_r, v = phi
-            if not _isfinite(ul + ur + nl + nr + d_l + d_r + v):
-                self.trip(FaultKind.NAN, f"PHI controller output not finite: {phi!r}")
-                return 0.0, 0.0
-            pas_l += gp * (ul - nl)
-            pas_r += gp * (ur - nr)
-            req_l += gp * (ul - keep * nl)
-            req_r += gp * (ur - keep * nr)
-            dis_l += gp * d_l
-            dis_r += gp * d_r
-            stored_j += gp * v
+            pas_l += g * (ul - nl)
+            pas_r += g * (ur - nr)
+            req_l += g * (ul - keep * nl)
+            req_r += g * (ur - keep * nr)
+            dis_l += g * d_l
+            dis_r += g * d_r
+            stored_j += g * v
         if not (_isfinite(req_l) and _isfinite(req_r)):
             self.trip(FaultKind.NAN, f"torque request not finite: ({req_l!r}, {req_r!r})")
             return 0.0, 0.0
