@@ -113,3 +113,26 @@ def test_passivity_report_layout(tmp_path, data, capsys):
     assert ts["worst_j"] <= ts["tank_capacity_j"] and ts["worst_unaccounted_j"] < 1e-6
     assert np.all(np.abs(doc["standing_u_nm_kg"]) < 1e-12)
     assert "through the safety layer" in capsys.readouterr().out
+
+
+def test_try_train_adds_a_source_only_if_it_raises_the_score(tmp_path, capsys):
+    data = write_csv(tmp_path / "g.csv", subjects=("s1", "s2", "s3"), tasks=("LG", "SA"))
+    extra = write_csv(tmp_path / "x.csv", subjects=("x1",), tasks=("LG",))
+    out = tmp_path / "w.yaml"
+    assert main(["fit", "--data", f"csv:{data}", "--try-train", f"csv:{extra}", "--mode", "wop",
+                 "--out", str(out), "--quiet", "--stairs-weight", "1"]) == 0
+    t = load_controller(out).provenance["try_train"]
+    assert t["added"] == (t["score_with"] > t["score_without"])
+    assert t["sources"][0]["source"] == "csv:x.csv"
+    folds = load_controller(out).provenance["cv"]["folds"]
+    assert folds == ["s1", "s2", "s3"]  # the extra source is never held out
+
+
+def test_plot_panels_follow_fig2():
+    from movexd.tools.fit.plot import _rank
+
+    tasks = [("stair_descent", "SD"), ("level_walking", "LG"), ("stair_ascent", "SA"),
+             ("decline_walking", "RD"), ("incline_walking", "RA"), ("TOE", "TOE")]
+    ordered = [t for t, f in sorted(tasks, key=lambda x: _rank(*x))]
+    assert ordered == ["level_walking", "incline_walking", "decline_walking", "stair_ascent",
+                       "stair_descent", "TOE"]

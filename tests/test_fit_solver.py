@@ -111,3 +111,18 @@ def test_selection_takes_the_extended_basis_only_when_it_wins_every_fold(tmp_pat
         res = fitting.fit(cycles, sel.best)
         assert ("l_db" in res.coefficients) == (want == "extended")
         assert {r["basis"] for r in sel.table} == {"base", "extended"}
+
+
+def test_stair_ascent_flexion_scaling_changes_only_the_target(tmp_path):
+    cycles, _ = load_source(f"csv:{write_csv(tmp_path / 'd.csv', tasks=('LG', 'SA'))}")
+    sa = next(c for c in cycles if c.family == "SA")
+    lg = next(c for c in cycles if c.family == "LG")
+    yl, yr = fitting.target(sa, 1.5)
+    assert np.allclose(yr[sa.y_r > 0], 1.5 * sa.y_r[sa.y_r > 0])
+    assert np.array_equal(yr[sa.y_r <= 0], sa.y_r[sa.y_r <= 0])
+    assert fitting.target(lg, 1.5)[1] is lg.y_r  # other tasks untouched
+    a = fitting.fit(cycles, fitting.FitConfig(mode="wop", lam=1e-3))
+    b = fitting.fit(cycles, fitting.FitConfig(mode="wop", lam=1e-3, sa_flexion_scale=1.5))
+    assert a.coefficients != b.coefficients
+    # scores stay against the normative torque
+    assert fitting.score(b.coefficients, [sa], "wop")[0]["sim"] < 100.0
