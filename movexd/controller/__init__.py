@@ -4,10 +4,11 @@ Daemon API:
     spec = load_controller(path)        # validated ControllerSpec; ControllerFileError otherwise
     spec.needs_imu                      # bool: does it use phi/dphi?
     evaluate = spec.compile()           # built once
-    u_l, u_r = evaluate(theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi)   # N*m/kg, flexion +
+    u_l, u_r, leak_l, leak_r, diss_l, diss_r, storage = evaluate(
+        theta_l, theta_r, dtheta_l, dtheta_r, phi, dphi)   # N*m/kg, flexion +; compile.OUTPUTS
 """
 
-from movexd.controller.compile import Evaluator, build_evaluator
+from movexd.controller.compile import OUTPUTS, Evaluator, build_evaluator
 from movexd.controller.files import (
     ControllerFileError,
     ControllerSpec,
@@ -16,6 +17,7 @@ from movexd.controller.files import (
 )
 
 __all__ = [
+    "OUTPUTS",
     "ControllerFileError",
     "ControllerSpec",
     "Evaluator",

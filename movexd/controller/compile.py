@@ -26,8 +26,6 @@ from movexd.controller import basis
 Output = tuple[float, float, float, float, float, float, float]
 Evaluator = Callable[[float, float, float, float, float, float], Output]
 OUTPUTS = ("u_l", "u_r", "leak_l", "leak_r", "diss_l", "diss_r", "storage")
-# An evaluator's output for a controller that is not evaluated this tick.
-ZERO_OUTPUT: Output = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 _LEFT = {"a": "theta_l", "b": "theta_r", "da": "dtheta_l", "db": "dtheta_r",
          "g": "phi_l", "dg": "dphi_l", "o": "phi", "s": "psi", "ds": "dpsi"}
