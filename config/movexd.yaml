@@ -65,6 +65,14 @@ plausibility:                # sensors that talk but no longer measure (movexd/p
   psi_max_rad: 0.80          #   (trunk forward negative): outside these the IMU and hip disagree
   psi_rate_max_rad_s: 3.0    # 0.5..20: |dphi - dtheta_r| beyond this ...
   psi_rate_samples: 3        # ... for this many IMU samples running: they disagree
+passivity:                   # the energy tank (movexd/passivity.py, docs/controller.md "Energy tank")
+  tank_capacity_j: 40.0      # 0.1..1000 J, both hips: the most energy the parts of the command
+                             # without a passivity proof (leak terms, saturation, slew, LOA/mode
+                             # ramps) may deliver beyond what they take back. Full at arming;
+                             # refilled only by energy taken out of the wearer
+  fade_start_percent: 50     # 1..100: below this level the leak terms' share fades (smoothly)
+  reserve_percent: 10        # 0..fade_start: at and below this level the leak share is zero; an
+                             # empty tank while the command still injects is a `passivity` fault
 
 ramps:                       # the wearer never feels a step
   loa_rate_percent_per_s: 20 # 1..100: LOA follows its set point at this rate (0 -> 60 % in 3 s)

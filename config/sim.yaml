@@ -42,6 +42,10 @@ plausibility:                # sensors that talk but no longer measure (movexd/p
   psi_max_rad: 0.80          #   (trunk forward negative): outside these the IMU and hip disagree
   psi_rate_max_rad_s: 3.0    # 0.5..20: |dphi - dtheta_r| beyond this ...
   psi_rate_samples: 3        # ... for this many IMU samples running: they disagree
+passivity:                   # the energy tank (see config/movexd.yaml)
+  tank_capacity_j: 40.0
+  fade_start_percent: 50
+  reserve_percent: 10
 
 ramps:
   loa_rate_percent_per_s: 20

@@ -40,6 +40,7 @@ from .imu import CalibrationError, ImuReader, ImuSample, MountingCalibration, ph
 from .loop import DeadlineScheduler, Tick
 from .plausibility import SensorPlausibility
 from .safety import (
+    NO_OUTPUT,
     FaultKind,
     Mode,
     Refused,
@@ -145,7 +146,8 @@ class Daemon:
         self.clock = clock
         self.bench = bench
         self.safety = SafetyLayer(cfg.limits, cfg.ramps, cfg.subject.body_mass_kg,
-                                  imu_available=imu_reader is not None, loa=cfg.subject.loa)
+                                  imu_available=imu_reader is not None, loa=cfg.subject.loa,
+                                  passivity=cfg.passivity)
         self.period_ns = cfg.loop.period_ns
         self.period_s = self.period_ns / 1e9
         ms = self.period_ns / 1e6
@@ -227,16 +229,19 @@ class Daemon:
         first = self.safety.fault is None
         f = self.safety.trip(kind, detail, now_ns)
         if first:
-            rec = {"kind": f.kind.value, "detail": f.detail, "t_ns": f.t_ns,
-                   "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": self.phi,
-                   "tau_l": self.tau_l, "tau_r": self.tau_r}
-            self.fault_log.append(rec)
-            if self.log is not None:
-                self.log.error("fault", **rec)
-            if self.telemetry is not None:  # a bounded append; written by the writer's thread
-                self.telemetry.fault(f.kind.value, f.detail, time_ns=f.t_ns,
-                                     values={k: rec[k] for k in ("theta_l", "theta_r", "phi",
-                                                                 "tau_l", "tau_r")})
+            self._record_fault(f)
+
+    def _record_fault(self, f: Any) -> None:
+        rec = {"kind": f.kind.value, "detail": f.detail, "t_ns": f.t_ns,
+               "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": self.phi,
+               "tau_l": self.tau_l, "tau_r": self.tau_r}
+        self.fault_log.append(rec)
+        if self.log is not None:
+            self.log.error("fault", **rec)
+        if self.telemetry is not None:  # a bounded append; written by the writer's thread
+            self.telemetry.fault(f.kind.value, f.detail, time_ns=f.t_ns,
+                                 values={k: rec[k] for k in ("theta_l", "theta_r", "phi",
+                                                             "tau_l", "tau_r")})
 
     def on_overrun_fault(self, consecutive: int) -> None:
         # called from the scheduler inside the tick thread
@@ -409,16 +414,19 @@ class Daemon:
             self._cal_window = None
 
         # --- controllers and the safety layer (the one place limits are applied)
-        uwl = uwr = upl = upr = 0.0
+        ow = op = NO_OUTPUT  # (u_l, u_r, leak_l, leak_r, diss_l, diss_r, storage)
+        tl, tr, wl, wr = self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r
         if s.fault is None:
-            tl, tr, wl, wr = self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r
             if s.needs(Mode.WOP):
-                uwl, uwr = self.wop(tl, tr, wl, wr, 0.0, 0.0)
+                ow = self.wop(tl, tr, wl, wr, 0.0, 0.0)
             if s.needs(Mode.PHI):
-                upl, upr = self.phi_ctrl(tl, tr, wl, wr, self.phi, self.dphi)
-        tau_l, tau_r = s.step(dt, uwl, uwr, upl, upr)
-        self.u_l = s.w_wop * uwl + s.w_phi * upl
-        self.u_r = s.w_wop * uwr + s.w_phi * upr
+                op = self.phi_ctrl(tl, tr, wl, wr, self.phi, self.dphi)
+        was_ok = s.fault is None
+        tau_l, tau_r = s.step(dt, ow, op, wl, wr)
+        if was_ok and s.fault is not None:  # step() latched it: a NaN output, passivity
+            self._record_fault(s.fault)
+        self.u_l = s.w_wop * ow[0] + s.w_phi * op[0]
+        self.u_r = s.w_wop * ow[1] + s.w_phi * op[1]
 
         # --- the command
         if self.mcu_armed and not s.armed:
@@ -445,7 +453,8 @@ class Daemon:
         rec = (now, self.theta_l, self.theta_r, self.dtheta_l, self.dtheta_r, self.phi,
                self.dphi, self.u_l, self.u_r, tau_l, tau_r, self.tau_meas_l, self.tau_meas_r,
                s.target_mode.value, s.loa, flags,
-               self.scheduler.overruns if self.scheduler is not None else 0, s.body_mass_kg)
+               self.scheduler.overruns if self.scheduler is not None else 0, s.body_mass_kg,
+               s.tank.level_j, s.fade, s.tank.np_l_j, s.tank.np_r_j)
         self.recent.append(rec)
         if self.telemetry is not None:
             self.telemetry.record(rec)
@@ -653,6 +662,7 @@ class Daemon:
                         "imu_error": self.imu_error},
             "theta_l": self.theta_l, "theta_r": self.theta_r, "phi": _num(self.phi),
             "tau_l": self.tau_l, "tau_r": self.tau_r,
+            "passivity": s.tank.status(),
             "faults": {"active": None if f is None else {"kind": f.kind.value,
                                                          "detail": f.detail},
                        "past": len(s.history)},

@@ -260,7 +260,8 @@ def render_faults(result: Mapping[str, Any]) -> str:
 
 _BLOCKS = " ▁▂▃▄▅▆▇█"
 _TRACES = (("theta_l", "θl", "rad"), ("theta_r", "θr", "rad"), ("phi", "φ", "rad"),
-           ("tau_cmd_l", "τl", "N·m"), ("tau_cmd_r", "τr", "N·m"))
+           ("tau_cmd_l", "τl", "N·m"), ("tau_cmd_r", "τr", "N·m"),
+           ("tank_j", "E", "J"), ("tank_fade", "fd", ""))
 
 
 def sparkline(values: Sequence[Any], width: int) -> tuple[str, float, float]:

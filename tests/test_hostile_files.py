@@ -7,6 +7,7 @@ refused by the bounding rule (the composer's node count), never by a timeout.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -249,7 +250,8 @@ def test_f8_planted_links_are_never_followed(tmp_path, monkeypatch):
     target = tmp_path / "state" / "calibration.json"
     target.parent.mkdir()
     (target.parent / "calibration.tmp").symlink_to(victim)  # the old fixed temporary name
-    names = iter(["aaaaaaaaaaaa", "bbbbbbbbbbbb"])
+    names = itertools.chain(["aaaaaaaaaaaa", "bbbbbbbbbbbb"],
+                            (f"{k:012d}" for k in itertools.count()))
     monkeypatch.setattr(safeio.secrets, "token_hex", lambda n: next(names))
     (target.parent / ".calibration.json.aaaaaaaaaaaa.tmp").symlink_to(victim)  # guessed name
     cal = Calibration(0.01, -0.02, MountingCalibration(), "test")
@@ -258,7 +260,15 @@ def test_f8_planted_links_are_never_followed(tmp_path, monkeypatch):
     assert target.is_file() and not target.is_symlink()
     assert json.loads(target.read_text())["theta_zero_r_rad"] == -0.02
     assert sorted(p.name for p in target.parent.iterdir()) == [
-        ".calibration.json.aaaaaaaaaaaa.tmp", "calibration.json", "calibration.tmp"]
+        ".calibration.json.aaaaaaaaaaaa.tmp", "calibration.json",
+        "calibration.json.history.jsonl", "calibration.tmp"]
+    # the history is appended without following a link planted in its place either
+    other = tmp_path / "state2" / "calibration.json"
+    other.parent.mkdir()
+    (other.parent / "calibration.json.history.jsonl").symlink_to(victim)
+    said = save_calibration(other, cal)
+    assert said.startswith(str(other)) and "its history not kept" in said
+    assert victim.read_text() == "precious\n" and other.is_file()
 
 
 def test_f8_a_link_at_the_calibration_file_is_refused_and_left_alone(tmp_path):

@@ -45,6 +45,9 @@ FIELDS: tuple[str, ...] = (
     "flags",                   # bit field of safety/sensor flags (daemon-defined)
     "overruns",                # loop overruns so far
     "body_mass_kg",            # the body mass torque is scaled by, kg
+    "tank_j",                  # energy tank level after the tick, J (movexd/passivity.py)
+    "tank_fade",               # leak-share factor in this tick's command, 0..1 (1: all of it)
+    "np_l_j", "np_r_j",        # non-passive energy delivered so far this session per hip, J
 )
 INDEX = {name: i for i, name in enumerate(FIELDS)}
 
@@ -55,7 +58,7 @@ UNITS: dict[str, str] = {
     "phi": "rad", "dphi": "rad/s", "u_l": "N·m/kg", "u_r": "N·m/kg",
     "tau_cmd_l": "N·m", "tau_cmd_r": "N·m", "tau_meas_l": "N·m", "tau_meas_r": "N·m",
     "mode": "", "loa": "fraction", "flags": "bits", "overruns": "count",
-    "body_mass_kg": "kg",
+    "body_mass_kg": "kg", "tank_j": "J", "tank_fade": "fraction", "np_l_j": "J", "np_r_j": "J",
 }
 
 REC_CLOCK = "clock"
