@@ -39,7 +39,7 @@ def test_inlet_receives_records_on_their_utc_within_2_ms(tmp_path):
     while time.monotonic() < end:
         s = np.sin(n * 0.01)
         w.record((time.monotonic_ns(), s, -s, 0.1, -0.1, 0.3, 0.01, 0.2, -0.2, 5 * s, -5 * s,
-                  None, None, "phi", 0.35, 8, 0, 75.0))
+                  None, None, "phi", 0.35, 8, 0, 75.0) + (0.0,) * (len(FIELDS) - 18))
         if n == 100:
             w.event("mark", uid=1000, args={"text": "trial 1"})
         n += 1

@@ -23,9 +23,11 @@ META = {"daemon_version": "0.1.0", "config": {"rate_hz": 500, "loa_max_percent":
 
 
 def rec(i: int, mode: str = "wop") -> tuple:
+    """A tick record with every field of FIELDS (the ones a test does not care about: 0.0)."""
     t = i * 0.002
-    return (1_000_000_000 + i * 2_000_000, 0.5 * math.sin(t), -0.5 * math.sin(t), 0.1, -0.1,
-            0.3, 0.01, 0.2, -0.2, 5.0, -5.0, None, None, mode, 0.35, 0, i // 1000, 75.0)
+    first = (1_000_000_000 + i * 2_000_000, 0.5 * math.sin(t), -0.5 * math.sin(t), 0.1, -0.1,
+             0.3, 0.01, 0.2, -0.2, 5.0, -5.0, None, None, mode, 0.35, 0, i // 1000, 75.0)
+    return first + (0.0,) * (len(FIELDS) - len(first))
 
 
 def files(d) -> list[str]:
