@@ -29,6 +29,9 @@ from .schema import (
     PROTOCOL_VERSION,
     SCHEMA,
     SCHEMA_CRC32,
+    STREAM_PERIOD_US_MAX,
+    STREAM_PERIOD_US_MIN,
+    STREAM_PERIOD_US_NOMINAL,
     SignalSpec,
 )
 
@@ -79,6 +82,10 @@ def generate_header() -> str:
     out.append(f"#define MOVEX_CMD_TIMEOUT_MS_MIN {CMD_TIMEOUT_MS_MIN}u\n")
     out.append(f"#define MOVEX_CMD_TIMEOUT_MS_MAX {CMD_TIMEOUT_MS_MAX}u\n")
     out.append(f"#define MOVEX_LINK_LOST_MISSED_FRAMES {LINK_LOST_MISSED_FRAMES}u\n")
+    out.append("/* SET_CONFIG STREAM_PERIOD_US: 0 host-clocked (boot default), else MIN..MAX us */\n")
+    out.append(f"#define MOVEX_STREAM_PERIOD_US_MIN {STREAM_PERIOD_US_MIN}u\n")
+    out.append(f"#define MOVEX_STREAM_PERIOD_US_MAX {STREAM_PERIOD_US_MAX}u\n")
+    out.append(f"#define MOVEX_STREAM_PERIOD_US_NOMINAL {STREAM_PERIOD_US_NOMINAL}u\n")
     out.append("#define MOVEX_CAN_DLC 8u\n#define MOVEX_UART_SYNC 0x7Eu\n"
                "#define MOVEX_UART_OVERHEAD 7u\n#define MOVEX_UART_MAX_FRAME 15u\n\n")
     out.append("enum { MOVEX_OK = 0, MOVEX_ERR_LENGTH = -1, MOVEX_ERR_CRC8 = -2, "

@@ -40,6 +40,9 @@ from .schema import (
     PROTOCOL_VERSION,
     SCHEMA,
     SCHEMA_CRC32,
+    STREAM_PERIOD_US_MAX,
+    STREAM_PERIOD_US_MIN,
+    STREAM_PERIOD_US_NOMINAL,
     MessageSpec,
     SchemaError,
     SignalSpec,
@@ -47,6 +50,7 @@ from .schema import (
 
 __all__ = [
     "CMD_TIMEOUT_MS_DEFAULT", "CMD_TIMEOUT_MS_MAX", "CMD_TIMEOUT_MS_MIN", "LINK_LOST_MISSED_FRAMES",
+    "STREAM_PERIOD_US_MAX", "STREAM_PERIOD_US_MIN", "STREAM_PERIOD_US_NOMINAL",
     "PROTOCOL_VERSION", "SCHEMA_CRC32", "MSG", "State", "Fault", "Op", "Result", "ResetCause",
     "Mode", "Param", "EstopReason", "Joint", "LimitFlag", "EncodeError", "DecodeError", "encode",
     "decode", "encode_torque_cmd", "decode_torque_cmd", "encode_joint_state",
@@ -139,6 +143,7 @@ class Param(IntEnum):
     CMD_TIMEOUT_MS = 1
     TORQUE_LIMIT_MNM = 2
     SLEW_LIMIT_MNM_PER_MS = 3
+    STREAM_PERIOD_US = 4
 
 
 class EstopReason(IntEnum):
@@ -398,8 +403,8 @@ _TQ_MODE_MAX = _TQ.spec.signal("mode").maximum
 _TQ_SEED = _TQ.crc_seed
 _TQ_PACK = struct.Struct("<hhBBB").pack
 _TQ_UNPACK = struct.Struct("<hhBBBB").unpack
-_JS_L = _expect("JOINT_STATE_L", "<hhhB", ("position", "velocity", "torque", "echo_counter"))
-_JS_R = _expect("JOINT_STATE_R", "<hhhB", ("position", "velocity", "torque", "echo_counter"))
+_JS_L = _expect("JOINT_STATE_L", "<hhhB", ("position", "velocity", "torque", "sample_counter"))
+_JS_R = _expect("JOINT_STATE_R", "<hhhB", ("position", "velocity", "torque", "sample_counter"))
 _JS_POS, _JS_VEL, _JS_TAU = (_JS_L.spec.signal(n) for n in ("position", "velocity", "torque"))
 
 
@@ -453,7 +458,7 @@ def decode_torque_cmd(data: bytes | bytearray | memoryview) -> tuple[float, floa
 
 
 def encode_joint_state(joint: str, position_rad: float, velocity_rad_s: float, torque_nm: float,
-                       echo_counter: int) -> tuple[int, bytes]:
+                       sample_counter: int) -> tuple[int, bytes]:
     """JOINT_STATE_L/R -> (can_id, data). joint is 'L' or 'R'. Raises EncodeError."""
     seed = _JS_SEED.get(joint)
     if seed is None:
@@ -464,9 +469,9 @@ def encode_joint_state(joint: str, position_rad: float, velocity_rad_s: float, t
             raise _range_error(name, sig, v)
     try:
         body = _JS_PACK(round(position_rad / _JS_POS.scale), round(velocity_rad_s / _JS_VEL.scale),
-                        round(torque_nm / _JS_TAU.scale), echo_counter)
+                        round(torque_nm / _JS_TAU.scale), sample_counter)
     except struct.error as e:
-        raise EncodeError(f"{name}.echo_counter: value {echo_counter!r} not an integer in "
+        raise EncodeError(f"{name}.sample_counter: value {sample_counter!r} not an integer in "
                           f"[0, 255] ({e})") from None
     t = _T
     return _JS_ID[joint], body + _B1[t[t[t[t[t[t[t[seed ^ body[0]] ^ body[1]] ^ body[2]]
@@ -476,7 +481,7 @@ def encode_joint_state(joint: str, position_rad: float, velocity_rad_s: float, t
 
 def decode_joint_state(can_id: int,
                        data: bytes | bytearray | memoryview) -> tuple[float, float, float, int]:
-    """JOINT_STATE_L/R -> (position_rad, velocity_rad_s, torque_nm, echo_counter)."""
+    """JOINT_STATE_L/R -> (position_rad, velocity_rad_s, torque_nm, sample_counter)."""
     seed = _JS_SEED_BY_ID.get(can_id)
     if seed is None:
         raise DecodeError(f"CAN id 0x{can_id:03X} is not JOINT_STATE_L/R")
@@ -484,8 +489,8 @@ def decode_joint_state(can_id: int,
     if len(data) != 8 or (t[t[t[t[t[t[t[seed ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]]
                                 ^ data[4]] ^ data[5]] ^ data[6]] ^ 0xFF) != data[7]:
         _check_frame(_BY_ID[can_id].name, seed, data)
-    p, v, tau, echo, _crc = _JS_UNPACK(data)
-    return p * _JS_POS_SCALE, v * _JS_VEL_SCALE, tau * _JS_TAU_SCALE, echo
+    p, v, tau, counter, _crc = _JS_UNPACK(data)
+    return p * _JS_POS_SCALE, v * _JS_VEL_SCALE, tau * _JS_TAU_SCALE, counter
 
 
 # --- small helpers -----------------------------------------------------------------------------

@@ -340,3 +340,9 @@ CMD_TIMEOUT_MS_DEFAULT: int = int(SCHEMA.attributes["CmdTimeoutMs"])
 CMD_TIMEOUT_MS_MIN: int = int(SCHEMA.attribute_ranges["CmdTimeoutMs"][0])
 CMD_TIMEOUT_MS_MAX: int = int(SCHEMA.attribute_ranges["CmdTimeoutMs"][1])
 LINK_LOST_MISSED_FRAMES: int = int(SCHEMA.attributes["LinkLostMissedFrames"])
+
+# Board-clocked streaming: SET_CONFIG STREAM_PERIOD_US takes 0 (host-clocked, the boot default)
+# or a timer period within the DBC's StreamPeriodUs range; its value is the nominal period.
+STREAM_PERIOD_US_NOMINAL: int = int(SCHEMA.attributes["StreamPeriodUs"])
+STREAM_PERIOD_US_MIN: int = int(SCHEMA.attribute_ranges["StreamPeriodUs"][0])
+STREAM_PERIOD_US_MAX: int = int(SCHEMA.attribute_ranges["StreamPeriodUs"][1])

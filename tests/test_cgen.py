@@ -64,3 +64,5 @@ def test_cli_writes_header_and_source(tmp_path):
     assert f"#define MOVEX_SCHEMA_CRC32 0x{cgen.SCHEMA_CRC32:08X}u" in header
     assert "#define MOVEX_CMD_TIMEOUT_MS_DEFAULT 20u" in header
     assert "MOVEX_FAULT_CODE_CMD_TIMEOUT = 1" in header
+    assert "#define MOVEX_STREAM_PERIOD_US_MIN 500u" in header
+    assert "MOVEX_CONFIG_PARAM_STREAM_PERIOD_US = 4" in header

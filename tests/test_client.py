@@ -108,17 +108,18 @@ def test_status_fault_events_and_reboot_detection():
                   active_faults=codec.fault_mask([Fault.ESTOP, Fault.CMD_TIMEOUT]),
                   limit_flags=3, rx_errors=2, counter=5)
     link.push_msg("FAULT_EVENT", code=Fault.ESTOP, joint=0, value=1.0, mcu_time_ms=9, counter=0)
-    link.push_msg("TIME_SYNC", mcu_time_us=5_000_000, counter=0)
+    link.push_msg("TIME_SYNC", mcu_time_us=5_000_000, sample_counter=0, counter=0)
     c.poll()
     assert c.status.state == State.FAULT and c.status.active_faults == (Fault.CMD_TIMEOUT,
                                                                           Fault.ESTOP)
     assert [e.code for e in c.drain_fault_events()] == [Fault.ESTOP]
     link.t += 100_000_000
-    link.push_msg("TIME_SYNC", mcu_time_us=5_100_000, counter=1)
+    link.push_msg("TIME_SYNC", mcu_time_us=5_100_000, sample_counter=0, counter=1)
     c.poll()
     assert c.health.reboots_detected == 0
     link.t += 100_000_000
-    link.push_msg("TIME_SYNC", mcu_time_us=6_000, counter=0)  # clock restarted
+    # clock restarted
+    link.push_msg("TIME_SYNC", mcu_time_us=6_000, sample_counter=0, counter=0)
     c.poll()
     assert c.health.reboots_detected == 1 and not c.handshake_ok
 

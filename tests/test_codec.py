@@ -121,10 +121,10 @@ def test_joint_state_hot_path_matches_generic(joint, pos, vel, tau, echo):
     can_id, data = codec.encode_joint_state(joint, pos, vel, tau, echo)
     name = "JOINT_STATE_" + joint
     assert (can_id, data) == codec.encode(name, dict(position=pos, velocity=vel, torque=tau,
-                                                     echo_counter=echo))
+                                                     sample_counter=echo))
     _, vals = codec.decode(can_id, data)
     assert codec.decode_joint_state(can_id, data) == (
-        vals["position"], vals["velocity"], vals["torque"], vals["echo_counter"])
+        vals["position"], vals["velocity"], vals["torque"], vals["sample_counter"])
 
 
 def test_resolution_covers_the_device():
@@ -214,7 +214,7 @@ def test_hot_path_encode_errors():
         codec.encode_joint_state("L", 4.0, 0.0, 0.0, 0)
     with pytest.raises(codec.EncodeError, match=r"joint 'X', allowed 'L' or 'R'"):
         codec.encode_joint_state("X", 0.0, 0.0, 0.0, 0)
-    with pytest.raises(codec.EncodeError, match="echo_counter: value -1"):
+    with pytest.raises(codec.EncodeError, match="sample_counter: value -1"):
         codec.encode_joint_state("R", 0.0, 0.0, 0.0, -1)
 
 

@@ -42,7 +42,18 @@ def test_timeout_rule_comes_from_the_dbc():
     assert (schema.CMD_TIMEOUT_MS_MIN, schema.CMD_TIMEOUT_MS_DEFAULT,
             schema.CMD_TIMEOUT_MS_MAX) == (5, 20, 50)
     assert schema.LINK_LOST_MISSED_FRAMES == 3
-    assert codec.PROTOCOL_VERSION == schema.PROTOCOL_VERSION == (1, 0)
+    assert codec.PROTOCOL_VERSION == schema.PROTOCOL_VERSION == (2, 0)
+
+
+def test_stream_period_rule_comes_from_the_dbc():
+    assert (schema.STREAM_PERIOD_US_MIN, schema.STREAM_PERIOD_US_NOMINAL,
+            schema.STREAM_PERIOD_US_MAX) == (500, 2000, 20000)
+    assert DB.dbc.attributes["StreamPeriodUs"].value == 2000
+    assert codec.Param.STREAM_PERIOD_US == 4
+    js = DB.get_message_by_name("JOINT_STATE_L")
+    assert "Board-clocked" in js.comment and js.get_signal_by_name("sample_counter").start == 48
+    sync = DB.get_message_by_name("TIME_SYNC").get_signal_by_name("sample_counter")
+    assert (sync.start, sync.length) == (32, 8)
 
 
 def test_hash_ignores_line_endings_indentation_and_comments():
@@ -61,7 +72,8 @@ def test_hash_ignores_line_endings_indentation_and_comments():
         ("BO_ 33 TORQUE_CMD", "BO_ 34 TORQUE_CMD"),
         ('2 "ESTOP"', '2 "E_STOP"'),
         ('BA_ "GenMsgCycleTime" BO_ 33 2;', 'BA_ "GenMsgCycleTime" BO_ 33 1;'),
-        ('VERSION "1.0"', 'VERSION "1.1"'),
+        ('VERSION "2.0"', 'VERSION "2.1"'),
+        ('BA_ "StreamPeriodUs" 2000;', 'BA_ "StreamPeriodUs" 1000;'),
     ],
 )
 def test_hash_changes_with_wire_relevant_edits(old, new):

@@ -185,7 +185,8 @@ def test_handshake_mismatch_refused_by_host_and_firmware(virtual_pair):
 def test_version_mismatch_names_both_versions(virtual_pair):
     runner, client, _ = virtual_pair
     runner.call(lambda m, now: m.inject_identity(proto_version=(7, 3)))
-    with pytest.raises(HandshakeError, match=r"host speaks 1\.0, firmware speaks 7\.3"):
+    host = r"\.".join(map(str, codec.PROTOCOL_VERSION))
+    with pytest.raises(HandshakeError, match=rf"host speaks {host}, firmware speaks 7\.3"):
         client.handshake()
     assert not client.handshake_ok
 

@@ -616,7 +616,7 @@ class Stm32Model:
         self._limit_flags = 0
 
     def _send_time_sync(self, now_ns: int) -> None:
-        self._emit_encoded("TIME_SYNC", {"mcu_time_us": self.mcu_time_us(now_ns),
+        self._emit_encoded("TIME_SYNC", {"mcu_time_us": self.mcu_time_us(now_ns), "sample_counter": 0,
                                          "counter": self._next_counter(MSG.TIME_SYNC)})
 
     def _send_identity(self) -> None:
