@@ -82,7 +82,7 @@ def generate_header() -> str:
     out.append(f"#define MOVEX_CMD_TIMEOUT_MS_MIN {CMD_TIMEOUT_MS_MIN}u\n")
     out.append(f"#define MOVEX_CMD_TIMEOUT_MS_MAX {CMD_TIMEOUT_MS_MAX}u\n")
     out.append(f"#define MOVEX_LINK_LOST_MISSED_FRAMES {LINK_LOST_MISSED_FRAMES}u\n")
-    out.append("/* SET_CONFIG STREAM_PERIOD_US: 0 host-clocked (boot default), else MIN..MAX us */\n")
+    out.append("/* SET_CONFIG STREAM_PERIOD_US: 0 host-clocked (boot default), MIN..MAX us */\n")
     out.append(f"#define MOVEX_STREAM_PERIOD_US_MIN {STREAM_PERIOD_US_MIN}u\n")
     out.append(f"#define MOVEX_STREAM_PERIOD_US_MAX {STREAM_PERIOD_US_MAX}u\n")
     out.append(f"#define MOVEX_STREAM_PERIOD_US_NOMINAL {STREAM_PERIOD_US_NOMINAL}u\n")

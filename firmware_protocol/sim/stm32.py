@@ -17,10 +17,24 @@ Firmware facts modelled (see docs/protocol.md for the wire format):
 - HELLO carries the host's protocol version; ARM carries the host's schema CRC-32. ARM is
   refused before a successful HELLO (REFUSED_STATE) or on a schema mismatch (SCHEMA_MISMATCH).
 - Command timeout (default 20 ms, 5..50 ms by SET_CONFIG, cannot be disabled) is checked every
-  MCU tick (TICK_NS = 0.5 ms, 2 kHz) and reloaded only by a TORQUE_CMD with a valid CRC and a
-  counter different from the last accepted one, received while ARMED. Requests, e-stops and bad
-  or repeated frames never reload it. On expiry the output is zero at that tick and CMD_TIMEOUT
-  is latched.
+  MCU tick (TICK_NS = 0.5 ms, 2 kHz) and reloaded only by a fresh TORQUE_CMD with a valid CRC,
+  received while ARMED. Requests, e-stops and bad or stale frames never reload it. On expiry the
+  output is zero at that tick and CMD_TIMEOUT is latched.
+- Two clockings (SET_CONFIG STREAM_PERIOD_US). Host-clocked (0, the boot default): a command
+  with a counter different from the last accepted one is fresh, and the board answers it with a
+  JOINT_STATE pair sampled at its receipt, labelled with its counter. Board-clocked (a period):
+  the board samples on its own timer and sends each pair unasked, labelled with the sample
+  counter (+1 mod 256 per timer slot); the only fresh command is the first one carrying the
+  latest sample's counter; any other is stale (ignored, counted). TIME_SYNC then goes out right
+  after a sample's pair and dates it.
+- The board's clock (``BoardClock``) drifts against the host's by ``clock_drift_ppm``: the
+  sample timer, the MCU time in TIME_SYNC and FAULT_EVENT, and the measurements run on it (the
+  2 kHz housekeeping tick stays on the host clock: at 100 ppm a 20 ms timeout moves by 2 us,
+  well inside its 0.5 ms tick). ``board_stats()`` reports, on the board clock: latency from each
+  sample to the command for it, samples without a command before the next one, the largest gap
+  between fresh commands (``BoardStats``). A simulator that reaches a timer slot late takes the
+  sample when it gets there (dated then; later slots already due are skipped and counted), so
+  its own scheduling never shows as host latency.
 - Torque path, the one place limits apply: mode 0 or not ARMED -> 0; clamp to
   min(TORQUE_CEILING_NM, configured limit); slew-limited ramp of the applied torque (continuous
   in time, like an ISR ramp at a high rate); a fault zeroes the output at once (gate driver
@@ -49,6 +63,7 @@ from dataclasses import dataclass
 from .. import codec
 from ..codec import MSG, Fault, Op, Param, ResetCause, Result, State
 from ..crc import can_crc8
+from .boardclock import BoardClock, BoardStats
 from .gait import FourierGait, TrajectorySource
 
 Frame = tuple[int, bytes]
@@ -78,7 +93,15 @@ CONFIG_LIMITS: dict[Param, tuple[int, int, int]] = {
                            codec.CMD_TIMEOUT_MS_MAX),
     Param.TORQUE_LIMIT_MNM: (round(TORQUE_CEILING_NM * 1000), 0, round(TORQUE_CEILING_NM * 1000)),
     Param.SLEW_LIMIT_MNM_PER_MS: (500, 1, 12_800),
+    Param.STREAM_PERIOD_US: (0, 0, codec.STREAM_PERIOD_US_MAX),  # 0, or MIN..MAX (_valid)
 }
+
+
+def _valid(param: Param, value: int) -> bool:
+    _, lo, hi = CONFIG_LIMITS[param]
+    if param == Param.STREAM_PERIOD_US and value != 0:
+        lo = codec.STREAM_PERIOD_US_MIN
+    return lo <= value <= hi
 
 _JOINTS = ("L", "R")
 _JS_ID = {"L": int(MSG.JOINT_STATE_L), "R": int(MSG.JOINT_STATE_R)}
@@ -117,13 +140,19 @@ class Stm32Model:
         seed: int = 0,
         boot_config: dict[Param, int] | None = None,
         trajectory_t0_ns: int | None = None,
+        clock_drift_ppm: float = 0.0,
     ) -> None:
         self._boot_config = {p: lim[0] for p, lim in CONFIG_LIMITS.items()}
         for p, v in (boot_config or {}).items():
             _, lo, hi = CONFIG_LIMITS[Param(p)]
-            if not lo <= v <= hi:
+            if not _valid(Param(p), v):
                 raise ValueError(f"boot config {Param(p).name}={v} outside [{lo}, {hi}]")
             self._boot_config[Param(p)] = v
+        # The crystal: survives reboots. Stats are the bench's, not the firmware's: they too.
+        self.clock = BoardClock(now_ns, clock_drift_ppm)
+        self._stats = BoardStats(self.clock.board_ns(now_ns))
+        self._judge_open = True
+        self._next_slot = 0
         self.trajectory: TrajectorySource = trajectory if trajectory is not None else FourierGait()
         self.proto_version = proto_version
         self.schema_crc32 = schema_crc32 & 0xFFFFFFFF
@@ -172,13 +201,17 @@ class Stm32Model:
 
     def next_deadline_ns(self) -> int:
         """Earliest time at which tick() has work (a tick-grid time or a delayed frame)."""
-        t = min(self._next_status_ns, self._next_sync_ns, self._next_identity_ns)
+        t = min(self._next_status_ns, self._next_identity_ns)
+        if not self._stream_ns:  # board-clocked, TIME_SYNC goes out with a sample
+            t = min(t, self._next_sync_ns)
         if self._state == State.BOOT:
             t = min(t, self._boot_done_ns)
         if self._state == State.ARMED:
             t = min(t, self._timeout_tick_ns())
         if self._delayed:
             t = min(t, self._delayed[0][0])
+        if self._stream_ns:
+            t = min(t, self.clock.host_ns(self._next_sample_b))
         return t
 
     # read-only views for tests and runners
@@ -231,8 +264,22 @@ class Stm32Model:
     def config(self, param: Param) -> int:
         return self._config[Param(param)]
 
+    @property
+    def board_clocked(self) -> bool:
+        return self._stream_ns > 0
+
     def mcu_time_us(self, now_ns: int) -> int:
-        return ((now_ns - self._boot_start_ns) // 1000) & 0xFFFFFFFF
+        return ((self.clock.board_ns(now_ns) - self._boot_start_b) // 1000) & 0xFFFFFFFF
+
+    def board_stats(self, now_ns: int) -> BoardStats:
+        """A copy of the board's measurements since the last reset (summarise with
+        ``.as_dict(model.clock.board_ns(now_ns))``, outside any lock: it takes milliseconds)."""
+        return self._stats.copy()
+
+    def reset_board_stats(self, now_ns: int) -> None:
+        """Start a new measurement window now (e.g. after arming, for the steady part)."""
+        self._stats = BoardStats(self.clock.board_ns(now_ns))
+        self._judge_open = False  # a sample taken before the window is not judged in it
 
     def true_angles_rad(self, now_ns: int) -> tuple[float, float]:
         """Quantised encoder angles as the firmware sees them (before wire faults)."""
@@ -315,6 +362,10 @@ class Stm32Model:
         self._state = State.BOOT
         self._reset_cause = cause
         self._boot_start_ns = now_ns
+        self._boot_start_b = self.clock.board_ns(now_ns)
+        self._stream_ns = 0  # board-clocked period (board ns); 0 = host-clocked
+        self._next_sample_b = 0
+        self._awaiting: tuple[int, int] | None = None  # (counter, board ns) of the open sample
         self._boot_done_ns = now_ns + self._boot_duration_ns
         self._hello_ok = False
         self._config = dict(self._boot_config)
@@ -355,6 +406,7 @@ class Stm32Model:
             self._next_identity_ns = t
             for c in sorted(self._causes):  # a held e-stop or hardware fault survives a reset
                 self._latch(c, 0, 0.0, at_ns=t)
+            self._set_stream(t, self._config[Param.STREAM_PERIOD_US])
         if self._state == State.ARMED:
             t_exp = self._timeout_tick_ns()
             if t_exp <= now_ns:
@@ -364,6 +416,10 @@ class Stm32Model:
         self._integrate(now_ns)
         self._now_ns = now_ns
         if self._state != State.BOOT:
+            if self._stream_ns:
+                b = self.clock.board_ns(now_ns)
+                if b >= self._next_sample_b:
+                    self._take_sample(now_ns, b)
             self._periodic(now_ns)
         while self._delayed and self._delayed[0][0] <= now_ns:
             self._outbox.append(heapq.heappop(self._delayed)[2])
@@ -393,13 +449,38 @@ class Stm32Model:
         if now_ns >= self._next_status_ns:
             self._send_status()
             self._next_status_ns = self._next_due(self._next_status_ns, STATUS_PERIOD_NS, now_ns)
-        if now_ns >= self._next_sync_ns:
-            self._send_time_sync(now_ns)
+        if now_ns >= self._next_sync_ns and not self._stream_ns:  # board-clocked: with a sample
+            self._send_time_sync(now_ns, 0)
             self._next_sync_ns = self._next_due(self._next_sync_ns, TIME_SYNC_PERIOD_NS, now_ns)
         if now_ns >= self._next_identity_ns:
             self._send_identity()
             self._next_identity_ns = self._next_due(self._next_identity_ns, IDENTITY_PERIOD_NS,
                                                     now_ns)
+
+    def _take_sample(self, now_ns: int, b: int) -> None:
+        """The timer fired (maybe several slots ago, if the simulator was late): sample now."""
+        period = self._stream_ns
+        skipped = (b - self._next_sample_b) // period
+        slot = self._next_slot + skipped
+        nominal = self._next_sample_b + skipped * period
+        self._next_slot = slot + 1
+        self._next_sample_b = nominal + period
+        counter = slot & 0xFF
+        self._stats.on_sample(b - nominal, skipped, self._judge_open and self._awaiting is not None)
+        self._judge_open = True
+        self._awaiting = (counter, b)
+        if self.joint_states_enabled:
+            for i, j in enumerate(_JOINTS):
+                self._send_joint_state(now_ns, j, i, counter)
+        if now_ns >= self._next_sync_ns:
+            self._send_time_sync(now_ns, counter)
+            self._next_sync_ns = self._next_due(self._next_sync_ns, TIME_SYNC_PERIOD_NS, now_ns)
+
+    def _set_stream(self, now_ns: int, period_us: int) -> None:
+        self._stream_ns = period_us * 1000
+        self._awaiting = None
+        if period_us:  # the timer starts now; the counter carries on from the last slot
+            self._next_sample_b = self.clock.board_ns(now_ns) + self._stream_ns
 
     @staticmethod
     def _next_due(due: int, period: int, now_ns: int) -> int:
@@ -435,8 +516,19 @@ class Stm32Model:
         if mode not in (0, 1):
             self._rx_error(now_ns)
             return
-        if counter == self._last_counter:
+        b = self.clock.board_ns(now_ns)
+        if self._stream_ns:
+            open_sample = self._awaiting
+            if open_sample is None or counter != open_sample[0]:
+                self._stats.stale_commands += 1  # an older or answered sample: no feed
+                return
+            self._awaiting = None
+            self._stats.on_command(b, b - open_sample[1])
+        elif counter == self._last_counter:
+            self._stats.stale_commands += 1
             return  # a repeated buffer is not a fresh command: no feed, no reply
+        else:
+            self._stats.on_command(b, None)
         self._last_counter = counter
         if self._state == State.ARMED:
             self._last_feed_ns = now_ns
@@ -463,7 +555,7 @@ class Stm32Model:
             self._target[0] = self._target[1] = 0.0
             if self._state != State.ARMED:
                 self._applied[0] = self._applied[1] = 0.0
-        if self.joint_states_enabled:
+        if self.joint_states_enabled and not self._stream_ns:
             for i, j in enumerate(_JOINTS):
                 self._send_joint_state(now_ns, j, i, counter)
 
@@ -494,7 +586,7 @@ class Stm32Model:
         elif op == Op.CLEAR:
             result, rvalue = self._clear()
         elif op == Op.SET_CONFIG:
-            result, rvalue = self._set_config(param, value)
+            result, rvalue = self._set_config(now_ns, param, value)
         else:
             result, rvalue = Result.UNKNOWN_OP, op
         self._last_request = (op, token, int(result), rvalue)
@@ -528,16 +620,17 @@ class Stm32Model:
         self._enter_idle()
         return Result.OK, int(self._state)
 
-    def _set_config(self, param: int, value: int) -> tuple[Result, int]:
+    def _set_config(self, now_ns: int, param: int, value: int) -> tuple[Result, int]:
         if param not in CONFIG_LIMITS:
             return Result.BAD_PARAM, 0
         p = Param(param)
         if self._state == State.ARMED:
             return Result.REFUSED_STATE, self._config[p]
-        _, lo, hi = CONFIG_LIMITS[p]
-        if not lo <= value <= hi:
+        if not _valid(p, value):
             return Result.BAD_PARAM, self._config[p]
         self._config[p] = value
+        if p == Param.STREAM_PERIOD_US:
+            self._set_stream(now_ns, value)
         return Result.OK, value
 
     def _enter_idle(self) -> None:
@@ -560,7 +653,7 @@ class Stm32Model:
         self._emit_encoded("FAULT_EVENT", {
             "code": int(code), "joint": joint,
             "value": _sat(value if math.isfinite(value) else _FAULT_VALUE_MAX, _FAULT_VALUE_MAX),
-            "mcu_time_ms": ((t - self._boot_start_ns) // 1_000_000) & 0xFFFF,
+            "mcu_time_ms": ((self.clock.board_ns(t) - self._boot_start_b) // 1_000_000) & 0xFFFF,
             "counter": self._next_counter(MSG.FAULT_EVENT)})
 
     # ------------------------------------------------------------------ internals: frames out
@@ -615,8 +708,9 @@ class Stm32Model:
             "rx_errors": self._rx_errors, "counter": self._next_counter(MSG.STATUS)})
         self._limit_flags = 0
 
-    def _send_time_sync(self, now_ns: int) -> None:
-        self._emit_encoded("TIME_SYNC", {"mcu_time_us": self.mcu_time_us(now_ns), "sample_counter": 0,
+    def _send_time_sync(self, now_ns: int, sample_counter: int) -> None:
+        self._emit_encoded("TIME_SYNC", {"mcu_time_us": self.mcu_time_us(now_ns),
+                                         "sample_counter": sample_counter,
                                          "counter": self._next_counter(MSG.TIME_SYNC)})
 
     def _send_identity(self) -> None:

@@ -182,6 +182,26 @@ class Stm32SimRunner:
 
     snapshot = status  # the bench's name for it
 
+    def board_stats(self, reset: bool = False) -> dict[str, Any]:
+        """What the board measured on its own clock since the last reset (see BoardStats):
+        samples, cycles_without_command, board_latency_us {p50, p99, max, n}, max_gap_ms, ...;
+        with reset=True a new window starts now (e.g. once the steady part begins)."""
+        from ..codec import Param
+
+        with self.lock:
+            now = self._now()
+            out = self.model.tick(now)
+            m = self.model
+            snap = m.board_stats(now)
+            now_b = m.clock.board_ns(now)
+            period_us = m.config(Param.STREAM_PERIOD_US)
+            if reset:
+                m.reset_board_stats(now)
+        self._send(out)
+        d = snap.as_dict(now_b)  # outside the lock: summaries take a few ms
+        return {"t_ns": now, "clock": "board" if period_us else "host",
+                "stream_period_us": period_us, "clock_drift_ppm": m.clock.drift_ppm, **d}
+
     def start(self) -> Stm32SimRunner:
         self._thread = threading.Thread(target=self.run, name="stm32-sim", daemon=True)
         self._thread.start()
@@ -251,7 +271,9 @@ def _build_parser() -> argparse.ArgumentParser:
                     "adapter. With 'pty', the first stdout line is the device path to open.",
         epilog="fault injections (--inject KIND[=ARG]@SECONDS, repeatable):\n" + kinds
         + "\n\nstdin, one JSON line answered per line: 'status' (state, applied torque, first "
-          "fault, MCU time) and 'inject KIND[=ARG]' (at once).",
+          "fault, MCU time), 'stats' / 'stats reset' (the board's measurements on its own clock: "
+          "board_latency_us, cycles_without_command, max_gap_ms, ...; reset starts a new window) "
+          "and 'inject KIND[=ARG]' (at once).",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     link = p.add_mutually_exclusive_group(required=True)
     link.add_argument("--uart", metavar="PORT|pty", help="serve UART framing on a serial port, "
@@ -268,6 +290,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gait-t0-ns", type=int, default=None,
                    help="gait time origin as time.monotonic_ns() (share it with the IMU "
                         "simulator so both report one gait; default: now)")
+    p.add_argument("--clock-drift-ppm", type=float, default=0.0, metavar="PPM",
+                   help="the board's crystal against this host's clock, -1000..1000 ppm "
+                        "(+ = board fast; default 0): its sample timer and MCU time run on it")
     p.add_argument("--reset-cause", default="POWER_ON",
                    choices=[c.name for c in ResetCause], help="reset cause reported at start")
     p.add_argument("--inject", action="append", default=[], metavar="KIND[=ARG]@SECONDS",
@@ -290,6 +315,7 @@ def stdin_commands(runner: Stm32SimRunner, lines: Iterable[str],
 
         status               {"state", "applied_torque_nm": [l, r], "first_fault",
                               "mcu_time_us", "t_ns"}
+        stats [reset]        Stm32SimRunner.board_stats(reset): the board's measurements
         inject KIND[=ARG]    apply an injection now (kinds as --inject): {"injected", "t_ns"}
 
     t_ns is time.monotonic_ns() on this host when the command took effect (one clock for every
@@ -303,6 +329,8 @@ def stdin_commands(runner: Stm32SimRunner, lines: Iterable[str],
         try:
             if verb == "status" and len(words) == 1:
                 out: dict[str, Any] = runner.snapshot()
+            elif verb == "stats" and words[1:] in ([], ["reset"]):
+                out = runner.board_stats(reset=len(words) == 2)
             elif verb == "inject" and len(words) == 2:
                 inj = parse_injection(words[1].partition("@")[0])
                 at: list[int] = []
@@ -315,11 +343,21 @@ def stdin_commands(runner: Stm32SimRunner, lines: Iterable[str],
                 runner.call(apply)
                 out = {"injected": words[1], "t_ns": at[0]}
             else:
-                out = {"error": f"unknown command {line.strip()!r}; expected 'status' or "
-                                "'inject KIND[=ARG]'"}
+                out = {"error": f"unknown command {line.strip()!r}; expected 'status', "
+                                "'stats', 'stats reset' or 'inject KIND[=ARG]'"}
         except ValueError as e:
             out = {"error": str(e)}
         reply(json.dumps(out))
+
+
+def _fine_timer_slack() -> None:
+    """Wake on time: a normal thread's 50 us timer slack would jitter the sample timer."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK, 1 ns
+    except (OSError, AttributeError):
+        pass
 
 
 def _open_pty_server() -> tuple[int, str, int]:
@@ -393,9 +431,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=traj,
                            reset_cause=ResetCause[args.reset_cause], boot_config=boot_config,
-                           trajectory_t0_ns=args.gait_t0_ns)
+                           trajectory_t0_ns=args.gait_t0_ns,
+                           clock_drift_ppm=args.clock_drift_ppm)
     except ValueError as e:
-        print(f"movex-sim stm32: --cmd-timeout-ms: {e}", file=sys.stderr)
+        what = "--clock-drift-ppm" if "drift" in str(e) else "--cmd-timeout-ms"
+        print(f"movex-sim stm32: {what}: {e}", file=sys.stderr)
         transport.close()
         return 2
     if args.rt_priority:
@@ -404,6 +444,7 @@ def main(argv: list[str] | None = None) -> int:
         except (PermissionError, OSError, ValueError) as e:
             print(f"movex-sim stm32: SCHED_FIFO {args.rt_priority} not available ({e}); "
                   "running with normal priority", file=sys.stderr)
+    _fine_timer_slack()
     runner = Stm32SimRunner(transport, model, injections=injections)
 
     def _on_signal(signum: int, frame: Any) -> None:
