@@ -6,17 +6,30 @@
     counter = client.send_torque(1.0, -1.0) # never blocks on the reply
     js = client.joint_states                # latest matched L/R pair, rx stamps in monotonic ns
 
-Threading: the control loop calls send_torque() and reads the ``joint_states`` / ``status``
-properties (atomic reference reads of immutable objects, no locks on the hot path). A reader
-thread (``start()``) takes frames off the link, decodes them and publishes the results; it
-does as little as possible per frame (one decode, one small object) because it shares the GIL
-with the control loop. Without ``start()``, ``poll()`` does the same work in the caller's
-thread, e.g. from an asyncio ``loop.add_reader(transport.fileno(), client.poll)``; blocking
-requests then drive ``poll()`` themselves while they wait.
+Two ways to run it:
+
+- Threaded (``start()``): a reader thread takes frames off the link and publishes
+  ``joint_states`` / ``status`` (atomic reference reads of immutable objects, no locks on the
+  hot path); the control loop calls send_torque() and reads them.
+- Caller-driven, for a cycle thread that owns the link fd in its own selector: register
+  ``fileno()``, and when it is readable call ``read_available()``. It reads without blocking,
+  frames and decodes every complete frame in place into preallocated state, and returns how
+  many JOINT_STATE pairs completed; the latest is in ``pair`` (a ``JointPair`` updated in
+  place: ``pair.rx_ns`` is when the last byte of it was read). ``Stm32Client(...,
+  snapshots=False)`` skips the JointStates objects the threaded API publishes. Requests
+  (``submit``) are answered when read_available() sees their REPLY; after
+  ``set_external_reader()`` the blocking helpers (request, handshake, ...) wait for that
+  instead of reading the link themselves.
+
+Clocking (protocol 2.0): host-clocked (the boot default) the board answers each command with
+the pair; board-clocked (``set_config(Param.STREAM_PERIOD_US, period_us)``) the board sends a
+pair every period on its own timer and ``send_torque`` answers the latest pair (its
+sample_counter). ``clock`` (a ``ClockSync``) maps the board's clock to ours from TIME_SYNC.
 """
 
 from __future__ import annotations
 
+import select
 import threading
 import time
 from collections import deque
@@ -24,10 +37,13 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
+from typing import Any
 
 from . import codec
+from .clocksync import ClockSync
 from .codec import MSG, Fault, Joint, Op, Param, ResetCause, Result, State
-from .transport.base import Received, Transport, TransportClosed
+from .crc import CRC8_TABLE
+from .transport.base import Transport, TransportClosed
 
 RETRY_INTERVAL_S = 0.025
 MAX_ATTEMPTS = 8
@@ -59,22 +75,40 @@ class RequestRefused(RequestError):
     """The firmware answered with a result other than OK."""
 
 
+class JointPair:
+    """The latest JOINT_STATE pair, preallocated and overwritten in place (no object per
+    frame). Read it in the thread that calls read_available(); ``seq`` counts pairs."""
+
+    __slots__ = ("position_l_rad", "velocity_l_rad_s", "torque_l_nm", "position_r_rad",
+                 "velocity_r_rad_s", "torque_r_nm", "counter", "rx_ns", "sample_ns",
+                 "cmd_sent_ns", "seq")
+
+    def __init__(self) -> None:
+        self.position_l_rad = self.velocity_l_rad_s = self.torque_l_nm = 0.0
+        self.position_r_rad = self.velocity_r_rad_s = self.torque_r_nm = 0.0
+        self.counter = 0  # sample_counter of the pair
+        self.rx_ns = 0  # monotonic ns when the read that completed the pair returned
+        self.sample_ns = 0  # host-time estimate of the sample (see Stm32Client._complete)
+        self.cmd_sent_ns = 0  # host-clocked: when we sent the command it answers; else 0
+        self.seq = 0  # pairs completed so far (0: none yet)
+
+
 @dataclass(frozen=True, slots=True)
 class JointState:
     position_rad: float
     velocity_rad_s: float
     torque_nm: float  # measured
-    echo_counter: int
+    echo_counter: int  # the sample_counter (host-clocked: the command it answers)
     rx_ns: int
 
 
 @dataclass(frozen=True, slots=True)
 class JointStates:
-    """Both joints' answer to one TORQUE_CMD (same echo counter)."""
+    """One JOINT_STATE pair (same sample counter: host-clocked, the command it answers)."""
 
     left: JointState
     right: JointState
-    echo_counter: int
+    echo_counter: int  # the sample_counter (host-clocked: the command it answers)
     rx_ns: int  # receipt of the later of the two frames (monotonic ns)
     cmd_sent_ns: int  # when we sent the command it echoes (0 if not sent by us)
 
@@ -152,7 +186,8 @@ class Stm32Client:
                  schema_crc32: int = codec.SCHEMA_CRC32,
                  retry_interval_s: float = RETRY_INTERVAL_S, max_attempts: int = MAX_ATTEMPTS,
                  on_joint_states: Callable[[JointStates], None] | None = None,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
+                 snapshots: bool = True) -> None:
         if max_attempts < 1 or not retry_interval_s > 0:
             raise ValueError("max_attempts must be >= 1 and retry_interval_s > 0")
         self.transport = transport
@@ -163,6 +198,13 @@ class Stm32Client:
         self._max_attempts = max_attempts
         self.on_joint_states = on_joint_states  # called in the receiving thread; keep it light
         self._clock = clock_ns
+        self.snapshots = snapshots  # publish JointStates objects (threaded API) per pair
+        self.pair = JointPair()
+        self.clock = ClockSync()
+        self.stream_period_us = 0  # 0 host-clocked; else the board's sample period
+        self._read = getattr(transport, "read_available", None)
+        self._crc8_verified = bool(getattr(transport, "crc8_verified", False))
+        self._external_reader = False
         # published state (immutable objects, replaced whole)
         self.joint_states: JointStates | None = None
         self.status: Status | None = None
@@ -185,8 +227,9 @@ class Stm32Client:
         self._sent_ns = [0] * 256
         self._sent_index = [0] * 256  # commands_sent when each counter value was last used
         self._answered_index = 0  # commands_sent index of the last command answered
-        self._last_echo: int | None = None
-        self._half: list[JointState | None] = [None, None]
+        self._last_echo: int | None = None  # sample counter of the last pair
+        self._half_l: tuple[int, int, int, int] | None = None  # raw (pos, vel, tau, counter)
+        self._half_r: tuple[int, int, int, int] | None = None
         self._ver: tuple[tuple[int, int], tuple[int, int, int], int, ResetCause, int] | None = None
         self._schema: tuple[int, int, int] | None = None
         # requests
@@ -224,37 +267,68 @@ class Stm32Client:
         self.close()
 
     def _reader(self) -> None:
-        t = self.transport
         try:
             while not self._stop.is_set():
-                rx = t.receive(0.0125 if self._pending else 0.1)
-                while rx is not None:
-                    self._on_frame(rx)
-                    rx = t.receive(0.0)
-                if self._pending:
-                    self._service(self._clock())
+                self.poll(0.0125 if self._pending else 0.1)
         except TransportClosed as e:
             if not self._stop.is_set():
                 self.closed_reason = str(e)
 
-    def poll(self, timeout_s: float = 0.0) -> int:
-        """Process every frame available now (waiting up to timeout_s for the first) and drive
-        request retries. For callers without the reader thread. Returns frames processed."""
-        n = 0
-        rx = self.transport.receive(timeout_s)
-        while rx is not None:
-            self._on_frame(rx)
-            n += 1
+    def fileno(self) -> int | None:
+        """The fd to select on for read_available() (for python-can's virtual bus, an eventfd
+        its deliveries signal); None when the link has none (then poll with a timeout)."""
+        return self.transport.fileno() if self._read is not None else None
+
+    def read_available(self) -> int:
+        """Non-blocking: decode every frame the link has now into the client's state, drive
+        request retries; returns the number of JOINT_STATE pairs completed (the latest in
+        ``pair``). Raises TransportClosed."""
+        before = self._js_rx
+        if self._read is not None:
+            self._read(self._on_body)
+        else:  # a transport with only receive()
             rx = self.transport.receive(0.0)
+            while rx is not None:
+                self._on_body(rx.can_id, rx.data, 0, len(rx.data), rx.rx_ns)
+                rx = self.transport.receive(0.0)
         if self._pending:
             self._service(self._clock())
-        return n
+        return self._js_rx - before
+
+    def poll(self, timeout_s: float = 0.0) -> int:
+        """read_available(), first waiting up to timeout_s for the link to have something.
+        For callers without a selector of their own. Returns frames processed."""
+        before = self._frames_rx
+        if timeout_s > 0:
+            fd = self.fileno()
+            if fd is not None:
+                try:
+                    select.select([fd], [], [], timeout_s)
+                except (OSError, ValueError) as e:
+                    raise TransportClosed(f"{self.transport.name}: {e}") from e
+            else:
+                rx = self.transport.receive(timeout_s)
+                if rx is not None:
+                    self._on_body(rx.can_id, rx.data, 0, len(rx.data), rx.rx_ns)
+        self.read_available()
+        return self._frames_rx - before
+
+    def set_external_reader(self, external: bool = True) -> None:
+        """Another thread now calls read_available(): request(), handshake() and friends wait
+        for it to see the replies instead of reading the link themselves."""
+        self._external_reader = external
+
+    def _reads_here(self) -> bool:
+        if self._external_reader:
+            return False
+        return self._thread is None or not self._thread.is_alive()
 
     # ------------------------------------------------------------------ torque stream
     def send_torque(self, tau_l_nm: float, tau_r_nm: float, mode: int = 1) -> int:
-        """Send one TORQUE_CMD (mode 1 = torque, 0 = heartbeat); returns its counter.
-        Raises codec.EncodeError for values the wire cannot carry (never saturates)."""
-        c = (self._counter + 1) & 0xFF
+        """Send one TORQUE_CMD (mode 1 = torque, 0 = heartbeat); returns its counter:
+        host-clocked the next one, board-clocked the latest pair's sample_counter (the command
+        for that sample). Raises codec.EncodeError for values the wire cannot carry."""
+        c = self.pair.counter if self.stream_period_us else (self._counter + 1) & 0xFF
         data = codec.encode_torque_cmd(tau_l_nm, tau_r_nm, mode, c)
         self._counter = c
         self._sent_ns[c] = self._clock()
@@ -271,40 +345,81 @@ class Stm32Client:
                                                     "counter": self._counter}))
 
     # ------------------------------------------------------------------ receive path
-    def _on_frame(self, rx: Received) -> None:
-        can_id, data, rx_ns = rx
+    def _on_body(self, can_id: int, buf: Any, off: int, n: int, rx_ns: int) -> None:
+        """One frame, its data in buf[off:off + n] (the transport's buffer: read it now)."""
         self._frames_rx += 1
         self._last_rx_ns = rx_ns
-        if can_id == MSG.JOINT_STATE_L or can_id == MSG.JOINT_STATE_R:
-            try:
-                pos, vel, tau, echo = codec.decode_joint_state(can_id, data)
-            except codec.DecodeError:
+        if can_id == _JS_L or can_id == _JS_R:
+            if n != 8 or (not self._crc8_verified and (
+                    _T[_T[_T[_T[_T[_T[_T[_JS_SEED[can_id] ^ buf[off]] ^ buf[off + 1]]
+                                   ^ buf[off + 2]] ^ buf[off + 3]] ^ buf[off + 4]]
+                          ^ buf[off + 5]] ^ buf[off + 6]] ^ 0xFF) != buf[off + 7]):
                 self._decode_errors += 1
                 return
-            js = JointState(pos, vel, tau, echo, rx_ns)
-            i = 0 if can_id == MSG.JOINT_STATE_L else 1
-            self._half[i] = js
-            other = self._half[1 - i]
-            if other is not None and other.echo_counter == echo:
-                self._half = [None, None]
-                last = self._last_echo
-                if last is not None:
-                    gap = (echo - last) & 0xFF
-                    if gap > 1:
-                        self._missed += gap - 1
-                self._last_echo = echo
-                self._answered_index = self._sent_index[echo]
-                self._js_rx += 1
-                pair = (JointStates(js, other, echo, rx_ns, self._sent_ns[echo]) if i == 0
-                        else JointStates(other, js, echo, rx_ns, self._sent_ns[echo]))
-                self.joint_states = pair
-                if self.on_joint_states is not None:
-                    self.on_joint_states(pair)
+            raw = _JS_UNPACK_FROM(buf, off)  # (position, velocity, torque, counter), raw
+            if can_id == _JS_L:
+                other = self._half_r
+                if other is not None and other[3] == raw[3]:
+                    self._complete(raw, other, rx_ns)
+                else:
+                    self._half_l = raw
+            else:
+                other = self._half_l
+                if other is not None and other[3] == raw[3]:
+                    self._complete(other, raw, rx_ns)
+                else:
+                    self._half_r = raw
             return
+        data = buf if off == 0 and len(buf) == n else buf[off:off + n]
         try:
             self._on_message(*codec.decode(can_id, data), rx_ns)
         except ValueError:  # DecodeError, or a value outside its value table (e.g. state 7)
             self._decode_errors += 1
+
+    def _complete(self, left: tuple[int, int, int, int], right: tuple[int, int, int, int],
+                  rx_ns: int) -> None:
+        """Both halves of sample ``left[3]`` are in: write them into ``pair``."""
+        counter = left[3]
+        self._half_l = self._half_r = None
+        last = self._last_echo
+        if last is not None:
+            gap = (counter - last) & 0xFF
+            if gap > 1:
+                self._missed += gap - 1
+        self._last_echo = counter
+        self._js_rx += 1
+        rec = self.pair
+        rec.position_l_rad = left[0] * _POS_SCALE
+        rec.velocity_l_rad_s = left[1] * _VEL_SCALE
+        rec.torque_l_nm = left[2] * _TAU_SCALE
+        rec.position_r_rad = right[0] * _POS_SCALE
+        rec.velocity_r_rad_s = right[1] * _VEL_SCALE
+        rec.torque_r_nm = right[2] * _TAU_SCALE
+        rec.counter = counter
+        rec.rx_ns = rx_ns
+        rec.seq = self._js_rx
+        if self.stream_period_us:
+            # the board is the clock: every command so far predates this pair
+            self._answered_index = self._commands_sent
+            rec.cmd_sent_ns = 0
+            at = self.clock.sample_host_ns(counter, self.stream_period_us)
+            rec.sample_ns = rx_ns if at is None else at
+        else:
+            # host-clocked, the board sampled when our command arrived: date it by the send
+            self._answered_index = self._sent_index[counter]
+            sent = self._sent_ns[counter]
+            rec.cmd_sent_ns = sent
+            rec.sample_ns = sent or rx_ns
+        if self.snapshots:
+            pair = JointStates(
+                JointState(rec.position_l_rad, rec.velocity_l_rad_s, rec.torque_l_nm, counter,
+                           rx_ns),
+                JointState(rec.position_r_rad, rec.velocity_r_rad_s, rec.torque_r_nm, counter,
+                           rx_ns),
+                counter, rx_ns, rec.cmd_sent_ns)
+            self.joint_states = pair
+            if self.on_joint_states is not None:
+                self.on_joint_states(pair)
 
     def _on_message(self, name: str, s: dict[str, float | int], rx_ns: int) -> None:
         if name == "STATUS":
@@ -327,6 +442,8 @@ class Stm32Client:
                 if us + REBOOT_DEFICIT_US < last_us and not wrapped:
                     self._on_reboot()
             self.mcu_time = (us, rx_ns)
+            self.clock.update(us, rx_ns,
+                              int(s["sample_counter"]) if self.stream_period_us else None)
         elif name == "VERSION_INFO":
             cause = ResetCause(int(s["reset_cause"]))
             self._ver = ((int(s["proto_major"]), int(s["proto_minor"])),
@@ -354,6 +471,8 @@ class Stm32Client:
         self._reboots += 1
         self.handshake_ok = False  # the firmware forgot our HELLO; a new handshake is needed
         self._last_echo = None  # its counter history is gone too
+        self.stream_period_us = 0  # it boots host-clocked
+        self.clock.reset()
 
     def _on_reply(self, r: Reply) -> None:
         with self._req_lock:
@@ -406,7 +525,7 @@ class Stm32Client:
         budget = timeout_s if timeout_s is not None else (
             self._retry_ns * (self._max_attempts + 1) / 1e9 + 0.1)
         end = time.monotonic() + budget
-        threaded = self._thread is not None and self._thread.is_alive()
+        threaded = not self._reads_here()
         while True:
             try:
                 if threaded:
@@ -455,7 +574,7 @@ class Stm32Client:
                 self.handshake_error = "no VERSION/SCHEMA_ID after HELLO"
                 raise HandshakeError(f"{self.handshake_error} within {timeout_s} s on "
                                      f"{self.transport.name}")
-            if self._thread is None:
+            if self._reads_here():
                 self.poll(0.002)
             else:
                 time.sleep(0.001)
@@ -493,10 +612,22 @@ class Stm32Client:
         if p == Param.NONE:
             raise ValueError("set_config: choose a parameter: " +
                              ", ".join(x.name for x in Param if x != Param.NONE))
-        return self._ok(Op.SET_CONFIG, p, value, what=f" {p.name}={value}").value
+        now = self._ok(Op.SET_CONFIG, p, value, what=f" {p.name}={value}").value
+        if p == Param.STREAM_PERIOD_US:
+            self._set_clocking(now)
+        return now
 
     def get_config(self, param: Param) -> int:
-        return self._ok(Op.GET_CONFIG, param, 0, what=f" {Param(param).name}").value
+        now = self._ok(Op.GET_CONFIG, param, 0, what=f" {Param(param).name}").value
+        if Param(param) == Param.STREAM_PERIOD_US:
+            self._set_clocking(now)
+        return now
+
+    def _set_clocking(self, period_us: int) -> None:
+        if period_us != self.stream_period_us:
+            self.stream_period_us = period_us
+            self._last_echo = None  # board samples and our commands count apart
+            self._half_l = self._half_r = None
 
     # ------------------------------------------------------------------ health
     @property
@@ -517,6 +648,15 @@ class Stm32Client:
         while self.fault_events:
             out.append(self.fault_events.popleft())
         return out
+
+
+_JS_L = int(MSG.JOINT_STATE_L)
+_JS_R = int(MSG.JOINT_STATE_R)
+_JS_SEED = {_JS_L: codec.LAYOUTS["JOINT_STATE_L"].crc_seed,
+            _JS_R: codec.LAYOUTS["JOINT_STATE_R"].crc_seed}
+_JS_UNPACK_FROM = codec.LAYOUTS["JOINT_STATE_L"].struct.unpack_from  # bytes 0..6, L = R
+_POS_SCALE, _VEL_SCALE, _TAU_SCALE = codec.JOINT_STATE_SCALES
+_T = CRC8_TABLE
 
 
 def _v(v: tuple[int, int]) -> str:

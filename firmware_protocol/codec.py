@@ -418,6 +418,8 @@ if ([_numeric(s) for s in _JS_L.signals] != [_numeric(s) for s in _JS_R.signals]
         or any(s.offset != 0 for s in (_JS_POS, _JS_VEL, _JS_TAU, _TQ.spec.signal("tau_l")))):
     raise SchemaError("hot paths expect L/R symmetric layouts with zero offsets")
 _JS_POS_SCALE, _JS_VEL_SCALE, _JS_TAU_SCALE = _JS_POS.scale, _JS_VEL.scale, _JS_TAU.scale
+JOINT_STATE_SCALES: tuple[float, float, float] = (_JS_POS_SCALE, _JS_VEL_SCALE, _JS_TAU_SCALE)
+"""(position, velocity, torque) per raw unit of JOINT_STATE_L/R (hot paths decoding in place)."""
 _JS_SEED = {"L": _JS_L.crc_seed, "R": _JS_R.crc_seed}
 _JS_ID = {"L": _JS_L.frame_id, "R": _JS_R.frame_id}
 _JS_SEED_BY_ID = {_JS_L.frame_id: _JS_L.crc_seed, _JS_R.frame_id: _JS_R.crc_seed}

@@ -15,11 +15,16 @@ Frame (7 + LEN bytes, at most 15)::
   ``verify_can_crc8``) a wrong CAN crc8 in byte 7 is rejected and the search restarts at the
   byte after that 0x7E, so a good frame hidden behind garbage or a truncated frame is found.
   Checking the CAN crc8 too makes a misframed candidate pass with probability 2^-24, not 2^-16.
+
+``FrameParser.scan`` hands each frame to a sink as (can_id, buffer, offset, length, rx_ns),
+without copying it (the link's non-blocking read path decodes it in place); ``feed`` returns
+copies and is what tools and tests use.
 """
 
 from __future__ import annotations
 
 from binascii import crc_hqx
+from collections.abc import Callable
 
 from .crc import CRC8_TABLE
 
@@ -106,62 +111,82 @@ class FrameParser:
 
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[tuple[int, int, bytes]]:
         """Add received bytes; return the frames completed by them as (seq, can_id, data)."""
+        out: list[tuple[int, int, bytes]] = []
+
+        def collect(can_id: int, buf: bytearray, off: int, n: int, _rx: int) -> None:
+            out.append((buf[off - 3], can_id, bytes(buf[off:off + n])))
+
+        self.scan(chunk, collect, 0)
+        return out
+
+    def scan(self, chunk: bytes | bytearray | memoryview, sink: FrameSink, rx_ns: int) -> int:
+        """Add received bytes and call ``sink(can_id, buf, off, length, rx_ns)`` for every frame
+        they complete, its data being ``buf[off:off + length]`` (valid during the call only: no
+        copy is made). Returns the number of frames delivered."""
         buf = self._buf
         buf += chunk
-        out: list[tuple[int, int, bytes]] = []
         p = 0
         n_buf = len(buf)
         t8 = CRC8_TABLE
-        while True:
-            i = buf.find(SYNC, p)
-            if i < 0:
-                self.bytes_dropped += n_buf - p
-                p = n_buf
-                break
-            self.bytes_dropped += i - p
-            p = i
-            if n_buf - p < 2:
-                break
-            n = buf[p + 1]
-            if n > MAX_DATA:
-                self.bad_lengths += 1
-                self.bytes_dropped += 1
-                p += 1
-                continue
-            end = p + OVERHEAD + n
-            if end > n_buf:
-                break
-            can_id = buf[p + 3] | (buf[p + 4] << 8)
-            if can_id > 0x7FF:
-                self.bad_ids += 1
-                self.bytes_dropped += 1
-                p += 1
-                continue
-            if crc_hqx(buf[p + 1:end - 2], 0xFFFF) != (buf[end - 2] << 8 | buf[end - 1]):
-                self.crc_errors += 1
-                self.bytes_dropped += 1
-                p += 1
-                continue
-            d0 = p + HEADER_LEN
-            if n == 8 and self.verify_can_crc8:
-                c8 = t8[t8[0xFF ^ buf[p + 3]] ^ buf[p + 4]]
-                for k in range(d0, d0 + 7):
-                    c8 = t8[c8 ^ buf[k]]
-                if (c8 ^ 0xFF) != buf[d0 + 7]:
+        check8 = self.verify_can_crc8
+        delivered = 0
+        try:
+            while True:
+                i = buf.find(SYNC, p)
+                if i < 0:
+                    self.bytes_dropped += n_buf - p
+                    p = n_buf
+                    break
+                self.bytes_dropped += i - p
+                p = i
+                if n_buf - p < 2:
+                    break
+                n = buf[p + 1]
+                if n > MAX_DATA:
+                    self.bad_lengths += 1
+                    self.bytes_dropped += 1
+                    p += 1
+                    continue
+                end = p + OVERHEAD + n
+                if end > n_buf:
+                    break
+                lo = buf[p + 3]
+                hi = buf[p + 4]
+                if hi > 7:  # id > 0x7FF
+                    self.bad_ids += 1
+                    self.bytes_dropped += 1
+                    p += 1
+                    continue
+                if crc_hqx(buf[p + 1:end], 0xFFFF):  # residue 0 over LEN..CRC lo
+                    self.crc_errors += 1
+                    self.bytes_dropped += 1
+                    p += 1
+                    continue
+                d0 = p + HEADER_LEN
+                if n == 8 and check8 and (t8[t8[t8[t8[t8[t8[t8[t8[t8[0xFF ^ lo] ^ hi] ^ buf[d0]]
+                                          ^ buf[d0 + 1]] ^ buf[d0 + 2]] ^ buf[d0 + 3]]
+                                          ^ buf[d0 + 4]] ^ buf[d0 + 5]] ^ buf[d0 + 6]]
+                                          ^ 0xFF) != buf[d0 + 7]:
                     self.crc8_errors += 1
                     self.bytes_dropped += 1
                     p += 1
                     continue
-            seq = buf[p + 2]
-            last = self._last_seq
-            if last is not None:
-                gap = (seq - last - 1) & 0xFF
-                if gap != 0xFF:  # 0xFF means a repeated SEQ (sender restart), not 255 losses
-                    self.seq_gaps += gap
-            self._last_seq = seq
-            out.append((seq, can_id, bytes(buf[d0:d0 + n])))
-            self.frames += 1
-            p = end
-        if p:
-            del buf[:p]
-        return out
+                seq = buf[p + 2]
+                last = self._last_seq
+                if last is not None:
+                    gap = (seq - last - 1) & 0xFF
+                    if gap != 0xFF:  # 0xFF means a repeated SEQ (sender restart), not 255 losses
+                        self.seq_gaps += gap
+                self._last_seq = seq
+                self.frames += 1
+                p = end
+                delivered += 1
+                sink(lo | hi << 8, buf, d0, n, rx_ns)
+        finally:
+            if p:
+                del buf[:p]
+        return delivered
+
+
+FrameSink = Callable[[int, bytearray, int, int, int], None]
+"""Receives one frame: (can_id, buffer, offset of its data, data length, rx_ns)."""

@@ -1,5 +1,5 @@
 """Seeded fuzz of the CAN decoder (codec.decode and the two hot paths) and the client's frame
-handling (Stm32Client._on_frame, driven directly, no thread).
+handling (Stm32Client._on_body, driven directly, no thread).
 
 Every input is built from a known original so the oracle can judge the decoder:
 
@@ -19,7 +19,7 @@ Every input is built from a known original so the oracle can judge the decoder:
 A violation (``corrupted_accepted``) is an accepted frame whose crc8 is wrong, whose id is
 unknown, whose length is not 8, or whose decoded values differ from the independent decode;
 ``mismatch`` counts hot-path / generic disagreements. The client campaign feeds the same
-inputs to ``_on_frame`` and checks that nothing it publishes (joint states, status, identity,
+inputs to ``_on_body`` and checks that nothing it publishes (joint states, status, identity,
 fault events) carries a value outside the DBC range, and that every rejected frame is counted
 in ``decode_errors``.
 """
@@ -229,7 +229,7 @@ def run_decoder(n: int = 100_000, seed: int = 7) -> CanFuzzResult:
             keys: tuple[str, ...] = ("tau_l", "tau_r", "mode", "counter")
             ref = oracle_decode(tq_id, data)
         elif can_id in _JS_IDS or rng.random() < 0.1:
-            keys = ("position", "velocity", "torque", "echo_counter")
+            keys = ("position", "velocity", "torque", "sample_counter")
             ref = oracle_decode(can_id, data) if can_id in _JS_IDS else None
         else:
             continue
@@ -255,7 +255,7 @@ def run_decoder(n: int = 100_000, seed: int = 7) -> CanFuzzResult:
 
 
 class _NullTransport:
-    """Enough of a Transport for Stm32Client without a link (frames go to _on_frame)."""
+    """Enough of a Transport for Stm32Client without a link (frames go to _on_body)."""
 
     name = "fuzz"
     stats: dict[str, int] = {}
@@ -296,9 +296,8 @@ def _published_out_of_contract(client: Any) -> list[str]:
 
 
 def run_client(n: int = 100_000, seed: int = 8) -> CanFuzzResult:
-    """Stm32Client._on_frame on n seeded inputs, in this thread (no reader thread)."""
+    """Stm32Client._on_body on n seeded inputs, in this thread (no reader thread)."""
     from .client import Stm32Client
-    from .transport.base import Received
 
     rng = random.Random(seed)
     res = CanFuzzResult("can_client")
@@ -317,10 +316,10 @@ def run_client(n: int = 100_000, seed: int = 8) -> CanFuzzResult:
         client.fault_events.clear()  # so only this frame's event is checked
         before = client._decode_errors
         try:
-            client._on_frame(Received(can_id, data, next(clock)))
+            client._on_body(can_id, data, 0, len(data), next(clock))
         except Exception as e:  # noqa: BLE001
             res.crashes += 1
-            res.fail(f"_on_frame 0x{can_id:X} {data.hex()}: {e!r}")
+            res.fail(f"_on_body 0x{can_id:X} {data.hex()}: {e!r}")
             continue
         counted = client._decode_errors - before
         if want is None:

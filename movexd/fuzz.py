@@ -5,7 +5,7 @@ Targets, each reusing its module's seeded fuzzer and oracle:
 
   uart            firmware_protocol.fuzz: UART FrameParser, corrupted frames among good ones
   can             firmware_protocol.fuzz_can: codec.decode + decode_joint_state/torque_cmd
-  can_client      firmware_protocol.fuzz_can: Stm32Client._on_frame (no thread)
+  can_client      firmware_protocol.fuzz_can: Stm32Client._on_body (no thread)
   mip             movexd.imu.fuzz: MIP StreamParser (random, 1-error, framing, multi-error
                   campaigns) + field decoders, and here: ImuSample validity on hostile values
   control         movexd.control.fuzz: protocol.decode + schema.validate_request

@@ -20,7 +20,6 @@ from firmware_protocol.fuzz_can import (
     run_client,
     run_decoder,
 )
-from firmware_protocol.transport.base import Received
 
 JS_IDS = (codec.MSG.JOINT_STATE_L, codec.MSG.JOINT_STATE_R)
 known_ids = st.sampled_from(KNOWN_IDS)
@@ -93,7 +92,7 @@ def _client() -> Stm32Client:
 def test_client_never_publishes_a_value_outside_the_dbc(can_id, body):
     client = _client()
     data = _with_crc(can_id, body)
-    client._on_frame(Received(can_id, data, 1))
+    client._on_body(can_id, data, 0, len(data), 1)
     values = oracle_decode(can_id, data)
     assert values is not None
     published = client.status or client.identity or (client.fault_events or [None])[0]
@@ -108,11 +107,11 @@ def test_fault_event_with_an_unknown_joint_is_a_decode_error_not_an_event():
     client = _client()
     can_id, data = codec.encode("FAULT_EVENT", {"code": 5, "joint": 119, "value": 1.0,
                                                 "mcu_time_ms": 7, "counter": 0}, strict=False)
-    client._on_frame(Received(can_id, data, 1))
+    client._on_body(can_id, data, 0, len(data), 1)
     assert list(client.fault_events) == [] and client.health.decode_errors == 1
     can_id, data = codec.encode("FAULT_EVENT", {"code": 5, "joint": 2, "value": 1.0,
                                                 "mcu_time_ms": 7, "counter": 0})
-    client._on_frame(Received(can_id, data, 2))
+    client._on_body(can_id, data, 0, len(data), 2)
     (ev,) = client.fault_events
     assert ev.code == codec.Fault.ENCODER and ev.joint == 2 and ev.value == 1.0
 

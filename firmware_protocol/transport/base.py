@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import select
 import time
 from collections import deque
@@ -35,6 +36,30 @@ class Transport(Protocol):
     def stats(self) -> dict[str, int]: ...
 
     def close(self) -> None: ...
+
+
+def read_nonblocking(fd: int, size: int) -> bytes | None:
+    """What fd holds now, or None when it has nothing; never waits.
+
+    A tty set up with VMIN=0 (pyserial's timeout=0) reads b"" when it has nothing, non-blocking
+    or not, so b"" alone is not the end: "readable, yet nothing to read" is (EOFError). Other
+    failures raise OSError (EIO: a pty's other side closed; ValueError: fd closed here).
+    """
+    try:
+        chunk = os.read(fd, size)
+    except BlockingIOError:
+        return None
+    if chunk:
+        return chunk
+    if not select.select([fd], [], [], 0)[0]:
+        return None
+    try:
+        chunk = os.read(fd, size)
+    except BlockingIOError:
+        return None
+    if not chunk:
+        raise EOFError("end of stream")
+    return chunk
 
 
 class FdReceiver:

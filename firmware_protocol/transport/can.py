@@ -10,23 +10,81 @@ python-can traps handled here (see the design's timing notes):
   It also reads one byte per system call, too slow for 500 Hz here; ``slcan_chunked=True``
   swaps in a subclass that only reads in chunks (see slcan_chunked.py).
 - ``msg.timestamp`` is wall clock: we stamp ``time.monotonic_ns()`` on receipt.
+
+Non-blocking receive for a caller with its own selector: ``fileno()`` then
+``read_available(sink)``, which drains every frame waiting and hands each to
+``sink(can_id, data, 0, dlc, rx_ns)`` (``data`` is python-can's own bytearray: no copy). socketcan
+and slcan have a file descriptor. ``virtual`` has none, so ``fileno()`` gives an eventfd that
+each delivery to this bus signals (``VirtualWakeup``): the sender's ``put`` into our queue also
+writes the eventfd, one extra system call (~1 us) in the sending thread per frame, and the
+reader clears it with one read per drain.
 """
 
 from __future__ import annotations
 
+import os
+import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import can
 
 from .base import Received, TransportClosed, TransportError
 
+FrameSink = Callable[[int, Any, int, int, int], None]
+
 VIRTUAL_RX_QUEUE = 4096
+
+
+class VirtualWakeup:
+    """An eventfd that python-can's virtual bus signals whenever it delivers to ``bus``.
+
+    The virtual bus is a list of per-receiver ``queue.Queue`` objects, and a sender ``put``s a
+    copy into each. Wrapping our queue's ``put`` (after the item is in) makes every delivery
+    selectable. The reader must clear the eventfd *before* draining the queue, so a frame
+    put in between signals again instead of waiting unseen.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        q = getattr(bus, "queue", None)
+        if not isinstance(q, queue.Queue):
+            raise TransportError(f"{type(bus).__name__}: no delivery queue to watch")
+        self.fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        self._queue = q
+        self._open = [True]
+        put = q.put
+        fd = self.fd
+        write = os.eventfd_write
+        is_open = self._open
+
+        def signalling_put(item: Any, block: bool = True, timeout: float | None = None) -> None:
+            put(item, block, timeout)  # queue.Full propagates: not delivered, not signalled
+            if is_open[0]:
+                write(fd, 1)
+
+        q.put = signalling_put  # type: ignore[method-assign]
+        write(fd, 1)  # a frame put just before the wrap is seen by the first drain
+
+    def clear(self) -> None:
+        try:
+            os.eventfd_read(self.fd)
+        except BlockingIOError:
+            pass
+
+    def close(self) -> None:
+        """Stop signalling first: a closed fd's number may be reused by another file."""
+        if self._open[0]:
+            self._open[0] = False
+            del self._queue.put  # the queue's own put again
+            os.close(self.fd)
 
 
 class CanTransport:
     """Classic 8-byte, 11-bit-id frames on a python-can bus."""
+
+    crc8_verified = False  # CAN's own CRC only: the client checks the end-to-end crc8
 
     def __init__(self, bus: can.BusABC | None = None, *, interface: str = "virtual",
                  channel: str | None = "movex", bitrate: int | None = 1_000_000,
@@ -58,6 +116,9 @@ class CanTransport:
         self._lock = threading.Lock()  # the client's tick and reader thread both send
         self._closed = False
         self._stats = {"frames_rx": 0, "frames_tx": 0, "tx_dropped": 0, "bad_frames": 0}
+        self._wakeup: VirtualWakeup | None = None
+        self._fd: int | None = None
+        self._fd_known = False
 
     def send(self, can_id: int, data: bytes) -> None:
         if self._closed:
@@ -96,12 +157,51 @@ class CanTransport:
             if deadline is not None:
                 timeout_s = max(0.0, deadline - time.monotonic())
 
+    def read_available(self, sink: FrameSink) -> int:
+        """Non-blocking: hand every frame waiting to ``sink(can_id, data, 0, dlc, rx_ns)``;
+        returns the frames delivered. Raises TransportClosed."""
+        if self._closed:
+            raise TransportClosed(f"{self.name}: closed")
+        if self._wakeup is not None:
+            self._wakeup.clear()
+        recv = self.bus.recv
+        n = 0
+        while True:
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError, ValueError, TypeError) as e:
+                if self._closed:
+                    raise TransportClosed(f"{self.name}: closed") from e
+                raise TransportClosed(f"{self.name}: receive failed: {e}") from e
+            if msg is None:
+                break
+            if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd
+                    or msg.dlc != 8):
+                self._stats["bad_frames"] += 1
+                continue
+            n += 1
+            sink(msg.arbitration_id, msg.data, 0, 8, time.monotonic_ns())
+        self._stats["frames_rx"] += n
+        return n
+
     def fileno(self) -> int | None:
-        try:
-            fd = self.bus.fileno()
-        except (NotImplementedError, AttributeError, OSError):
-            return None
-        return fd if isinstance(fd, int) and fd >= 0 else None
+        """The bus's file descriptor; for ``virtual`` a delivery eventfd (set up on the first
+        call, so buses nobody selects on pay nothing); None when there is neither."""
+        if not self._fd_known:
+            self._fd_known = True
+            try:
+                fd = self.bus.fileno()
+            except (NotImplementedError, AttributeError, OSError):
+                fd = None
+            if not (isinstance(fd, int) and fd >= 0):
+                fd = None
+                from can.interfaces.virtual import VirtualBus
+
+                if isinstance(self.bus, VirtualBus):
+                    self._wakeup = VirtualWakeup(self.bus)
+                    fd = self._wakeup.fd
+            self._fd = fd
+        return self._fd
 
     @property
     def stats(self) -> dict[str, int]:
@@ -114,3 +214,5 @@ class CanTransport:
                 self.bus.shutdown()
             except (can.CanError, OSError):
                 pass
+            if self._wakeup is not None:
+                self._wakeup.close()

@@ -5,6 +5,11 @@ too); ``UartTransport(fd)`` wraps a raw file descriptor, e.g. the master end of 
 ``open_pty_pair()``. I/O is select + os.read/os.write on the descriptor (pyserial keeps no user
 space buffer on POSIX), non-blocking: a write that cannot complete within ``send_timeout_s`` is
 dropped and counted rather than stalling the caller (the stream is "latest wins").
+
+Two ways to receive: ``receive(timeout_s)`` (blocking, a Received per frame) or, for a caller
+that owns the fd in its own selector, ``read_available(sink)``: one non-blocking read, every
+complete frame handed to ``sink`` in place (see ``framing.FrameParser.scan``); the parser has
+checked each frame's CRC-16 and CAN crc8 (``crc8_verified``).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from collections import deque
 from typing import Any
 
 from .. import framing
-from .base import FdReceiver, Received, TransportClosed, TransportError
+from .base import FdReceiver, Received, TransportClosed, TransportError, read_nonblocking
 
 
 def open_pty_pair() -> tuple[int, int, str]:
@@ -37,6 +42,9 @@ def open_pty_pair() -> tuple[int, int, str]:
 class UartTransport(FdReceiver):
     """Frames over a byte stream (serial port or pty), with CRC-16 framing and resync."""
 
+    crc8_verified = True  # the frame parser rejects 8-byte frames with a wrong CAN crc8
+    READ_SIZE = 4096
+
     def __init__(self, fd: int, *, name: str = "uart", owner: Any = None,
                  send_timeout_s: float = 0.002) -> None:
         self.fd = fd
@@ -48,7 +56,8 @@ class UartTransport(FdReceiver):
         self._seq = 0
         self._lock = threading.Lock()
         self._closed = False
-        self._stats = {"frames_rx": 0, "frames_tx": 0, "tx_dropped": 0, "bytes_rx": 0}
+        self._stats = {"frames_tx": 0, "tx_dropped": 0}
+        self._bytes_rx = 0
         os.set_blocking(fd, False)
 
     @classmethod
@@ -83,22 +92,43 @@ class UartTransport(FdReceiver):
                     raise TransportClosed(f"{self.name}: write failed: {e}") from e
         self._stats["frames_tx"] += 1
 
-    def _read_available(self) -> None:
+    def read_available(self, sink: framing.FrameSink) -> int:
+        """Non-blocking: read what the fd holds and hand every complete frame to
+        ``sink(can_id, buf, off, length, rx_ns)`` (rx_ns: monotonic ns after the read that
+        completed it). Returns the frames delivered; raises TransportClosed."""
+        n = 0
+        while self._pending:  # frames a receive() call already took off the line
+            can_id, data, rx_ns = self._pending.popleft()
+            sink(can_id, data, 0, len(data), rx_ns)  # type: ignore[arg-type]
+            n += 1
+        while True:
+            chunk = self._read_chunk()
+            if chunk is None:
+                return n
+            n += self._parser.scan(chunk, sink, time.monotonic_ns())
+            if len(chunk) < self.READ_SIZE:
+                return n
+
+    def _read_chunk(self) -> bytes | None:
         try:
-            chunk = os.read(self.fd, 4096)
-        except BlockingIOError:
-            return
-        except OSError as e:
-            if e.errno == errno.EIO:  # pty: the other side closed
+            chunk = read_nonblocking(self.fd, self.READ_SIZE)
+        except EOFError:
+            raise TransportClosed(f"{self.name}: end of stream") from None
+        except (OSError, ValueError) as e:
+            if isinstance(e, OSError) and e.errno == errno.EIO:  # pty: the other side closed
                 raise TransportClosed(f"{self.name}: peer hung up") from e
             raise TransportClosed(f"{self.name}: read failed: {e}") from e
-        if not chunk:
-            raise TransportClosed(f"{self.name}: end of stream")
-        rx_ns = time.monotonic_ns()
-        self._stats["bytes_rx"] += len(chunk)
-        for _seq, can_id, data in self._parser.feed(chunk):
-            self._pending.append(Received(can_id, data, rx_ns))
-            self._stats["frames_rx"] += 1
+        if chunk is not None:
+            self._bytes_rx += len(chunk)
+        return chunk
+
+    def _read_available(self) -> None:
+        chunk = self._read_chunk()
+        if chunk is not None:
+            self._parser.scan(chunk, self._queue, time.monotonic_ns())
+
+    def _queue(self, can_id: int, buf: bytearray, off: int, n: int, rx_ns: int) -> None:
+        self._pending.append(Received(can_id, bytes(buf[off:off + n]), rx_ns))
 
     def fileno(self) -> int | None:
         return self.fd
@@ -106,6 +136,8 @@ class UartTransport(FdReceiver):
     @property
     def stats(self) -> dict[str, int]:
         s = dict(self._stats)
+        s["frames_rx"] = self._parser.frames
+        s["bytes_rx"] = self._bytes_rx
         for k, v in self._parser.stats.items():
             s["parser_" + k] = v
         s["bad_frames"] = (self._parser.crc_errors + self._parser.crc8_errors
