@@ -8,6 +8,7 @@ import pytest
 
 from firmware_protocol.sim.gait import FourierGait
 from movexd.imu import (
+    DEFAULT_FILTER_FIELDS,
     ImuConfigError,
     ImuNackError,
     ImuSession,
@@ -19,6 +20,9 @@ from movexd.imu import (
 from movexd.imu import commands as cmd
 from movexd.imu.fields import FILTER_SET
 from movexd.imu.sim import SimulatedImu
+
+# the cycle's fields plus the device's time of each sample, to compare with the gait
+TIMED = (*DEFAULT_FILTER_FIELDS, "filter_timestamp")
 
 
 @pytest.fixture
@@ -41,7 +45,8 @@ def wait_for(pred, timeout_s=3.0):
 def test_session_configures_switches_baud_and_streams_phi_matching_the_gait(sim):
     mount = MountingCalibration.from_axes("+x", "-z", "+y")
     sim.mounting = mount
-    sess = ImuSession.open(sim.path, 115200, rate_hz=500, target_baud=921600)
+    sess = ImuSession.open(sim.path, 115200, rate_hz=500, target_baud=921600,
+                           filter_fields=TIMED)
     try:
         assert sess.device_info is not None and sess.device_info.model_name == "3DM-CX5-25"
         assert sess.base_rates_hz == {FILTER_SET: 500} and sim.baud == 921600
@@ -109,10 +114,10 @@ def test_wrong_baud_does_not_answer_ping(sim):
 
 def test_bandwidth_that_cannot_fit_the_baud_is_refused_before_opening():
     with pytest.raises(
-        ImuConfigError, match=r"needs 320 kbit/s .* 278 % of 115200 baud.*set baud >= 460800"
+        ImuConfigError, match=r"needs 250 kbit/s .* 217 % of 115200 baud.*set baud >= 460800"
     ):
         plan_streams(500, 115200)
-    with pytest.raises(ImuConfigError, match="87 % of 921600"):  # design note: too tight
+    with pytest.raises(ImuConfigError, match="79 % of 921600"):  # design note: too tight
         plan_streams(
             500,
             921600,
@@ -165,7 +170,8 @@ def test_dropouts_and_noise_still_give_phi_within_tolerance():
     )
     sim.start_pty()
     try:
-        sess = ImuSession.open(sim.path, 115200, rate_hz=500, target_baud=921600)
+        sess = ImuSession.open(sim.path, 115200, rate_hz=500, target_baud=921600,
+                               filter_fields=TIMED)
         got = []
         sess.start_reader(on_sample=got.append)
         assert wait_for(lambda: len(got) >= 200)

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from firmware_protocol.sim.gait import FourierGait
-from movexd.imu import ImuSession, MountingCalibration, phi_and_rate
+from movexd.imu import DEFAULT_FILTER_FIELDS, ImuSession, MountingCalibration, phi_and_rate
 
 
 @pytest.fixture
@@ -46,7 +46,8 @@ def test_full_session_over_a_pty_to_another_process(sim_process):
     proc, path, epoch = sim_process
     gait = FourierGait(stride_s=1.2)
     mount = MountingCalibration.from_axes("+x", "-z", "+y")
-    sess = ImuSession.open(path, 115200, rate_hz=250, target_baud=460800)
+    sess = ImuSession.open(path, 115200, rate_hz=250, target_baud=460800,
+                           filter_fields=(*DEFAULT_FILTER_FIELDS, "filter_timestamp"))
     got = []
     reader = sess.start_reader(on_sample=got.append)
     deadline = time.monotonic() + 5

@@ -19,7 +19,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from .sample import ImuSample
+from .sample import AttitudeSample, ImuSample
 
 Mat3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 IDENTITY: Mat3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -247,7 +247,7 @@ def _orthonormalise(m: Mat3) -> Mat3:
     return ((x[0], x[1], x[2]), (y[0], y[1], y[2]), z)
 
 
-def _down_in_sensor(sample: ImuSample) -> tuple[float, float, float]:
+def _down_in_sensor(sample: AttitudeSample) -> tuple[float, float, float]:
     """World down (0, 0, 1) in sensor axes: the third row of R_ws."""
     if sample.quaternion is not None:
         w, x, y, z = sample.quaternion
@@ -260,7 +260,8 @@ def _down_in_sensor(sample: ImuSample) -> tuple[float, float, float]:
     raise ValueError("sample has no attitude (quaternion or Euler)")
 
 
-def phi_and_rate(sample: ImuSample, calibration: MountingCalibration) -> tuple[float, float]:
+def phi_and_rate(sample: AttitudeSample,
+                 calibration: MountingCalibration) -> tuple[float, float]:
     """(phi rad, dphi rad/s) of the right thigh. NaN if the sample lacks attitude or rate.
 
     Does not judge validity: check ``sample.invalid_reason()`` (valid flags, NaN, filter state)

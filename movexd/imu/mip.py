@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 from itertools import accumulate
+from typing import Protocol
 
 SYNC1 = 0x75
 SYNC2 = 0x65
@@ -119,19 +120,33 @@ class ParserCounters:
     bytes_in: int = 0
 
 
+class FastPath(Protocol):
+    """Takes the packets of one descriptor set in place (see movexd.imu.layout)."""
+
+    descriptor_set: int
+
+    def take(self, buf: bytearray, pos: int, recv_ns: int) -> bool: ...
+    def take_packet(self, packet: Packet, recv_ns: int) -> None: ...
+
+
 class StreamParser:
     """Turns arbitrary byte chunks into packets, resyncing after garbage or bad checksums.
 
     ``feed(chunk)`` returns the complete packets found so far (possibly none). A bad candidate
     advances the search by one byte, so a real packet hidden inside a misframed one is still
     found. Nothing that fails the checksum or the field structure is ever returned.
+
+    With a ``fast`` path, packets of its descriptor set are not returned: each one whose
+    checksum passed goes to ``fast.take(buf, pos, recv_ns)``, which decodes it in place when it
+    has the expected layout, else (field structure checked) to ``fast.take_packet``.
     """
 
-    __slots__ = ("_buf", "counters")
+    __slots__ = ("_buf", "counters", "fast")
 
-    def __init__(self) -> None:
+    def __init__(self, fast: FastPath | None = None) -> None:
         self._buf = bytearray()
         self.counters = ParserCounters()
+        self.fast = fast
 
     @property
     def pending(self) -> int:
@@ -142,9 +157,11 @@ class StreamParser:
         self.counters.bytes_skipped += len(self._buf)
         self._buf.clear()
 
-    def feed(self, chunk: bytes | bytearray | memoryview) -> list[Packet]:
+    def feed(self, chunk: bytes | bytearray | memoryview, recv_ns: int = 0) -> list[Packet]:
         buf = self._buf
         c = self.counters
+        fast = self.fast
+        fast_set = fast.descriptor_set if fast is not None else -1
         c.bytes_in += len(chunk)
         buf += chunk
         out: list[Packet] = []
@@ -179,16 +196,24 @@ class StreamParser:
                 c.bytes_skipped += 1
                 pos += 1
                 continue
+            stop = end + CHECKSUM_LEN
+            if buf[pos + 2] == fast_set and fast.take(buf, pos, recv_ns):  # type: ignore[union-attr]
+                c.packets += 1
+                pos = stop
+                continue
             fields = split_fields(memoryview(head)[HEADER_LEN:])
             if fields is None:
                 c.malformed_packets += 1
                 c.bytes_skipped += 1
                 pos += 1
                 continue
-            stop = end + CHECKSUM_LEN
-            out.append(Packet(buf[pos + 2], tuple(fields), bytes(buf[pos:stop])))
+            packet = Packet(buf[pos + 2], tuple(fields), bytes(buf[pos:stop]))
             c.packets += 1
             pos = stop
+            if packet.descriptor_set == fast_set:
+                fast.take_packet(packet, recv_ns)  # type: ignore[union-attr]
+            else:
+                out.append(packet)
         if pos:
             del buf[:pos]
         return out

@@ -1,8 +1,15 @@
-"""Background reader: parses the IMU stream and publishes the latest sample, never blocking.
+"""IMU reader: parses the stream and keeps the latest sample, never blocking.
 
-The thread does little per packet (one read, parse, one frozen object) because any Python
-work it does competes with the control loop for the GIL (design/timing.md). Consumers call
-``latest()`` (an attribute read) and ``age_ns()`` from any thread.
+Two ways to run it:
+
+- Threaded (``start()``): a background thread reads and publishes ImuSample objects; consumers
+  call ``latest()`` (an attribute read) and ``age_ns()`` from any thread. It does little per
+  packet (one read, parse, one frozen object) because any Python work it does competes with
+  the control loop for the GIL (design/timing.md).
+- Caller-driven (``ImuSession.cycle_reader()``): no thread. A cycle thread selects on
+  ``fileno()`` and calls ``read_available()``, which reads without blocking, decodes every
+  complete packet with the session's precompiled layout (``PacketLayout``) into ``state``, an
+  ``ImuState`` overwritten in place, and returns how many new samples came.
 """
 
 from __future__ import annotations
@@ -15,10 +22,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from firmware_protocol.transport.base import read_nonblocking
+
 from .errors import ImuError
 from .fields import FILTER_SET, SENSOR_SET, DecodeCounters
+from .layout import ImuState, PacketLayout
 from .mip import StreamParser
 from .sample import ImuSample, sample_from_packet
+
+READ_SIZE = 4096
 
 
 class Transport(Protocol):
@@ -56,13 +68,20 @@ class ImuReader:
         primary_set: int = FILTER_SET,
         on_sample: Callable[[ImuSample], None] | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
+        layout: PacketLayout | None = None,
     ) -> None:
+        if layout is not None and layout.descriptor_set != primary_set:
+            raise ValueError(f"layout is for set 0x{layout.descriptor_set:02X}, the primary set "
+                             f"is 0x{primary_set:02X}")
         self._t = transport
         self.port = port
         self.primary_set = primary_set
         self._on_sample = on_sample
         self._clock = clock
-        self._parser = StreamParser()
+        self._layout = layout
+        self.state: ImuState = layout.state if layout is not None else ImuState()
+        self._parser = StreamParser(fast=layout)
+        self._fd: int | None = None
         self._dc = DecodeCounters()
         self._latest: dict[int, ImuSample | None] = {FILTER_SET: None, SENSOR_SET: None}
         self._primary: ImuSample | None = None
@@ -75,6 +94,8 @@ class ImuReader:
     # --- consumer side (any thread, never blocks) -----------------------------------------
 
     def latest(self) -> ImuSample | None:
+        if self._layout is not None:  # caller-driven: the state is the latest
+            return self.state.snapshot() if self.state.seq else None
         return self._primary
 
     def latest_of(self, descriptor_set: int) -> ImuSample | None:
@@ -82,10 +103,13 @@ class ImuReader:
 
     def age_ns(self, now_ns: int | None = None) -> int | None:
         """Nanoseconds since the latest primary sample was received, None if none yet."""
-        s = self._primary
-        if s is None:
+        if self._layout is not None:
+            recv_ns = self.state.recv_ns if self.state.seq else None
+        else:
+            recv_ns = self._primary.recv_ns if self._primary is not None else None
+        if recv_ns is None:
             return None
-        return (self._clock() if now_ns is None else now_ns) - s.recv_ns
+        return (self._clock() if now_ns is None else now_ns) - recv_ns
 
     @property
     def running(self) -> bool:
@@ -94,6 +118,11 @@ class ImuReader:
     def counters(self) -> ReaderCounters:
         p = self._parser.counters
         d = self._dc
+        if self._layout is not None:
+            lc = self._layout.counters
+            d = DecodeCounters(d.unknown_fields + lc.unknown_fields,
+                               d.malformed_fields + lc.malformed_fields,
+                               d.unknown_sets + lc.unknown_sets)
         return ReaderCounters(
             bytes_in=p.bytes_in,
             packets=p.packets,
@@ -131,9 +160,41 @@ class ImuReader:
 
     # --- reader thread ----------------------------------------------------------------------
 
-    def feed(self, chunk: bytes, recv_ns: int) -> None:
-        """Parse and publish one chunk (the thread calls this; tests may call it directly)."""
-        for packet in self._parser.feed(chunk):
+    def fileno(self) -> int | None:
+        fileno = getattr(self._t, "fileno", None)
+        return fileno() if fileno is not None else None
+
+    def read_available(self) -> int:
+        """Non-blocking: read what the port holds, decode every complete packet; returns the
+        number of new primary-set samples (the newest is ``state``). Raises ImuError when the
+        port is gone."""
+        fd = self._fd
+        if fd is None:
+            fd = self.fileno()
+            if fd is None:
+                raise ImuError(f"IMU on {self.port}: the port has no file descriptor to read "
+                               "without blocking")
+            os.set_blocking(fd, False)
+            self._fd = fd
+        n = 0
+        while True:
+            try:
+                chunk = read_nonblocking(fd, READ_SIZE)
+            except (EOFError, OSError, ValueError) as e:
+                raise ImuError(f"IMU on {self.port}: reading stopped: {e}") from e
+            if chunk is None:
+                return n
+            n += self.feed(chunk, self._clock())
+            if len(chunk) < READ_SIZE:
+                return n
+
+    def feed(self, chunk: bytes, recv_ns: int) -> int:
+        """Parse one chunk; returns how many new primary-set samples it completed (the
+        thread calls this; tests may call it directly)."""
+        lay = self._layout
+        before = lay.samples if lay is not None else 0
+        n = 0
+        for packet in self._parser.feed(chunk, recv_ns):
             dset = packet.descriptor_set
             if dset != FILTER_SET and dset != SENSOR_SET:
                 self._other += 1
@@ -146,9 +207,15 @@ class ImuReader:
             self._latest[dset] = s
             if dset == self.primary_set:
                 self._primary = s  # one reference store: atomic for readers
+                n += 1
             self._samples += 1
             if self._on_sample is not None:
                 self._on_sample(s)
+        if lay is not None:
+            k = lay.samples - before
+            self._samples += k
+            n += k
+        return n
 
     def _run(self) -> None:
         t = self._t

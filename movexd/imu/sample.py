@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from .fields import (
     FILTER_FLAG_NAN,
@@ -20,6 +20,54 @@ from .mip import Packet
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
+
+
+class AttitudeSample(Protocol):
+    """What phi/dphi and the validity checks read: an ImuSample or the reader's ImuState."""
+
+    @property
+    def quaternion(self) -> Quat | None: ...
+    @property
+    def euler_rpy(self) -> Vec3 | None: ...
+    @property
+    def angular_rate(self) -> Vec3 | None: ...
+    @property
+    def attitude_valid(self) -> bool: ...
+    @property
+    def rate_valid(self) -> bool: ...
+    @property
+    def filter_state(self) -> int | None: ...
+    @property
+    def filter_flags(self) -> int | None: ...
+
+
+def sample_invalid_reason(s: AttitudeSample) -> str | None:
+    """Why a sample must not be used for phi/dphi, or None if it is usable."""
+    if s.quaternion is not None:
+        att: tuple[float, ...] = s.quaternion
+        att_name = "quaternion"
+    elif s.euler_rpy is not None:
+        att, att_name = s.euler_rpy, "Euler angles"
+    else:
+        return "no attitude field (quaternion or Euler) in the IMU stream"
+    if not s.attitude_valid:
+        return f"IMU {att_name} valid flag is 0"
+    if not all(math.isfinite(v) for v in att):
+        return f"IMU {att_name} is not finite: {att}"
+    if s.quaternion is not None and not 0.5 < sum(v * v for v in att) < 1.5:
+        return f"IMU quaternion norm is {math.sqrt(sum(v * v for v in att)):.3g}, not 1"
+    if s.angular_rate is None:
+        return "no angular-rate field in the IMU stream"
+    if not s.rate_valid:
+        return "IMU angular-rate valid flag is 0"
+    if not all(math.isfinite(v) for v in s.angular_rate):
+        return f"IMU angular rate is not finite: {s.angular_rate}"
+    if s.filter_state is not None and (
+        s.filter_state != FILTER_STATE_RUNNING_VALID
+        or (s.filter_flags or 0) & FILTER_FLAG_NAN
+    ):
+        return filter_status_text(s.filter_state, s.filter_flags or 0)
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,31 +96,7 @@ class ImuSample:
 
     def invalid_reason(self) -> str | None:
         """Why this sample must not be used for phi/dphi, or None if it is usable."""
-        if self.quaternion is not None:
-            att: tuple[float, ...] = self.quaternion
-            att_name = "quaternion"
-        elif self.euler_rpy is not None:
-            att, att_name = self.euler_rpy, "Euler angles"
-        else:
-            return "no attitude field (quaternion or Euler) in the IMU stream"
-        if not self.attitude_valid:
-            return f"IMU {att_name} valid flag is 0"
-        if not all(math.isfinite(v) for v in att):
-            return f"IMU {att_name} is not finite: {att}"
-        if self.quaternion is not None and not 0.5 < sum(v * v for v in att) < 1.5:
-            return f"IMU quaternion norm is {math.sqrt(sum(v * v for v in att)):.3g}, not 1"
-        if self.angular_rate is None:
-            return "no angular-rate field in the IMU stream"
-        if not self.rate_valid:
-            return "IMU angular-rate valid flag is 0"
-        if not all(math.isfinite(v) for v in self.angular_rate):
-            return f"IMU angular rate is not finite: {self.angular_rate}"
-        if self.filter_state is not None and (
-            self.filter_state != FILTER_STATE_RUNNING_VALID
-            or (self.filter_flags or 0) & FILTER_FLAG_NAN
-        ):
-            return filter_status_text(self.filter_state, self.filter_flags or 0)
-        return None
+        return sample_invalid_reason(self)
 
     @property
     def valid(self) -> bool:

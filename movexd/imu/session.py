@@ -25,15 +25,17 @@ from .fields import (
     SPECS,
     DeviceInfo,
 )
+from .layout import PacketLayout
 from .mip import StreamParser
 from .reader import ImuReader, Transport
 from .sample import ImuSample
 
+# What the cycle reads (sample.py, attitude.phi_and_rate): attitude, rate, validity. Add
+# "filter_timestamp" for the device's time of each sample (e.g. to compare with a trajectory).
 DEFAULT_FILTER_FIELDS = (
     "filter_quaternion",
     "comp_angular_rate_rad_s",
     "filter_status",
-    "filter_timestamp",
 )
 BITS_PER_BYTE = 10  # 8N1
 SET_NAMES = {SENSOR_SET: "IMU", FILTER_SET: "filter"}
@@ -319,11 +321,24 @@ class ImuSession:
     # --- streaming -------------------------------------------------------------------------
 
     def start_reader(self, on_sample: Callable[[ImuSample], None] | None = None) -> ImuReader:
+        """A reader thread publishing ImuSample objects (``latest()``)."""
+        self.reader = ImuReader(self.transport, self.port, self._primary_set(), on_sample).start()
+        return self.reader
+
+    def cycle_reader(self) -> ImuReader:
+        """A reader without a thread, for a cycle thread: select on ``reader.fileno()``, call
+        ``reader.read_available()``; the newest sample is ``reader.state``, decoded with a
+        layout precompiled for the configured fields."""
+        primary = self._primary_set()
+        assert self.plan is not None
+        layout = PacketLayout(primary, self.plan.fields[primary])
+        self.reader = ImuReader(self.transport, self.port, primary, layout=layout)
+        return self.reader
+
+    def _primary_set(self) -> int:
         if self.plan is None:
             raise ImuError(f"IMU on {self.port} is not configured")
-        primary = FILTER_SET if FILTER_SET in self.plan.fields else SENSOR_SET
-        self.reader = ImuReader(self.transport, self.port, primary, on_sample).start()
-        return self.reader
+        return FILTER_SET if FILTER_SET in self.plan.fields else SENSOR_SET
 
     def close(self, send_idle: bool = True) -> None:
         if self.reader is not None:
