@@ -14,6 +14,7 @@ from movexd.imu.mip import (
     build_field,
     build_packet,
     checksum,
+    checksum_range,
     parse_packet,
 )
 from movexd.imu.sample import sample_from_packet
@@ -61,6 +62,17 @@ def test_checksum_trace_of_example_a():
         (0x08, 0x30),
     ]
     assert checksum(EXAMPLE_A[:-2]) == 0x1F14 == (a << 8 | b)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300), st.integers(0, 40))
+def test_checksum_equals_the_byte_by_byte_definition(data, start):
+    a = b = 0
+    for x in data:
+        a = (a + x) & 0xFF
+        b = (b + a) & 0xFF
+    assert checksum(data) == a << 8 | b
+    assert checksum_range(b"\x00" * start + data + b"\xff", start, start + len(data)) == a << 8 | b
 
 
 @pytest.mark.parametrize("raw", VERIFIED, ids=lambda r: r.hex()[:12])

@@ -3,13 +3,23 @@ sent unasked, commands matched to samples, and what the board measures (injected
 
 from __future__ import annotations
 
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 
 from firmware_protocol import codec
+from firmware_protocol.client import Stm32Client
 from firmware_protocol.codec import MSG, Fault, Op, Param, Result, State
 from firmware_protocol.sim.boardclock import BoardClock, Histogram
 from firmware_protocol.sim.gait import GaitSample, ScriptedTrajectory
 from firmware_protocol.sim.stm32 import Stm32Model
+from firmware_protocol.transport.uart import UartTransport
 from tests.test_sim_stm32 import MS, Host
 
 US = 1000
@@ -248,3 +258,54 @@ def test_histogram_percentiles():
     assert (s["p50"], s["p99"], s["max"], s["n"]) == (50.0, 99.0, 100.4, 100)
     hist.add(5_000_000)  # beyond the last bin: the maximum, exactly
     assert hist.percentile_us(1.0) == 5000.0
+
+
+def _sim_env() -> dict[str, str]:
+    repo = str(Path(__file__).resolve().parents[1])
+    return dict(os.environ, PYTHONPATH=repo + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def test_cli_drift_option_and_stats_on_stdin():
+    bad = subprocess.run([sys.executable, "-m", "movexd.simcli", "stm32", "--uart", "pty",
+                          "--clock-drift-ppm", "5000"], capture_output=True, text=True,
+                         timeout=10, env=_sim_env())
+    assert bad.returncode == 2 and "--clock-drift-ppm" in bad.stderr and "1000" in bad.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "movexd.simcli", "stm32", "--uart", "pty",
+                             "--clock-drift-ppm", "-80"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env=_sim_env())
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        path = proc.stdout.readline().strip()
+
+        def ask(line: str) -> dict:
+            proc.stdin.write(line + "\n")
+            proc.stdin.flush()
+            return json.loads(proc.stdout.readline())
+
+        host = ask("stats")
+        assert host["clock"] == "host" and host["board_latency_us"]["n"] == 0
+        client = Stm32Client(UartTransport.open(path), snapshots=False)
+        try:
+            client.handshake()
+            client.set_config(Param.STREAM_PERIOD_US, 1000)
+            fd = client.fileno()
+            assert fd is not None
+            assert ask("stats reset")["clock"] == "board"
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                if select.select([fd], [], [], 0.05)[0] and client.read_available():
+                    client.send_torque(0.0, 0.0, 0)
+            st = ask("stats")
+        finally:
+            client.close()
+        assert st["clock"] == "board" and st["stream_period_us"] == 1000
+        assert st["clock_drift_ppm"] == -80.0
+        assert 0.5 <= st["window_s"] < 5.0 and st["samples"] >= 300
+        assert st["commands"] > 0 and st["board_latency_us"]["n"] == st["commands"]
+        assert st["board_latency_us"]["p50"] is not None and st["max_gap_ms"] is not None
+        assert set(st) >= {"cycles_without_command", "stale_commands", "samples_skipped",
+                           "sample_emit_late_us", "t_ns"}
+        assert "error" in ask("stats now")
+    finally:
+        proc.terminate()
+        proc.wait(5)

@@ -67,11 +67,17 @@ class VirtualWakeup:
         q.put = signalling_put  # type: ignore[method-assign]
         write(fd, 1)  # a frame put just before the wrap is seen by the first drain
 
-    def clear(self) -> None:
+    def drain(self) -> list[can.Message]:
+        """Clear the eventfd, then take what the queue holds (a frame put after the clear
+        signals again). Straight from the queue: python-can's recv() costs ~3 us a frame in
+        filtering and debug logging, and this bus has neither filters nor anything to log."""
         try:
             os.eventfd_read(self.fd)
         except BlockingIOError:
             pass
+        q = self._queue
+        get = q.get_nowait
+        return [get() for _ in range(q.qsize())]  # we are the only consumer: all there
 
     def close(self) -> None:
         """Stop signalling first: a closed fd's number may be reused by another file."""
@@ -162,10 +168,20 @@ class CanTransport:
         returns the frames delivered. Raises TransportClosed."""
         if self._closed:
             raise TransportClosed(f"{self.name}: closed")
-        if self._wakeup is not None:
-            self._wakeup.clear()
-        recv = self.bus.recv
         n = 0
+        if self._wakeup is not None:
+            msgs = self._wakeup.drain()
+            rx_ns = time.monotonic_ns()
+            for msg in msgs:
+                if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+                        or msg.is_fd or msg.dlc != 8):
+                    self._stats["bad_frames"] += 1
+                    continue
+                n += 1
+                sink(msg.arbitration_id, msg.data, 0, 8, rx_ns)
+            self._stats["frames_rx"] += n
+            return n
+        recv = self.bus.recv
         while True:
             try:
                 msg = recv(0.0)

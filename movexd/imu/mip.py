@@ -8,9 +8,9 @@ the payload (see docs/imu.md).
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass
-from itertools import accumulate
 from typing import Protocol
 
 SYNC1 = 0x75
@@ -27,13 +27,30 @@ class MipFormatError(ValueError):
     """A packet or field cannot be built as asked (too long, bad descriptor)."""
 
 
-def checksum(data: bytes | bytearray | memoryview) -> int:
-    """MIP checksum of ``data`` (sync bytes to end of payload) as a 16-bit int, MSB first.
+# Adler-32 started from 0 computes exactly MIP's two sums (a = byte sum, b = sum of the running
+# a) before its modulo 65521; over 22 bytes neither can reach 65521 (b <= 255 * 22 * 23 / 2), so
+# per 22-byte piece zlib gives the true sums in C and the pieces are combined here.
+_ADLER_SPAN = 22
 
-    ``a`` is the byte sum and ``b`` the sum of the running values of ``a``; summing the
-    prefix sums with C-level builtins is ~10x faster than a per-byte Python loop.
-    """
-    return ((sum(data) & 0xFF) << 8) | (sum(accumulate(data)) & 0xFF)
+
+def checksum_range(buf: bytes | bytearray | memoryview, start: int, end: int) -> int:
+    """MIP checksum of buf[start:end] (sync bytes to end of payload), 16 bits, MSB first."""
+    a = b = 0
+    adler = zlib.adler32
+    p = start
+    while p < end:
+        q = p + _ADLER_SPAN if p + _ADLER_SPAN < end else end
+        v = adler(buf[p:q], 0)
+        b += (v >> 16) + (q - p) * a
+        a += v & 0xFFFF
+        p = q
+    return ((a & 0xFF) << 8) | (b & 0xFF)
+
+
+def checksum(data: bytes | bytearray | memoryview) -> int:
+    """MIP checksum of ``data``: ``a`` is the byte sum and ``b`` the sum of the running values
+    of ``a``, each mod 256; returned as ``a << 8 | b``."""
+    return checksum_range(data, 0, len(data))
 
 
 def build_field(descriptor: int, data: bytes = b"") -> bytes:
@@ -190,8 +207,7 @@ class StreamParser:
                     pos += 1
                     continue
                 break
-            head = buf[pos:end]
-            if ((buf[end] << 8) | buf[end + 1]) != checksum(head):
+            if ((buf[end] << 8) | buf[end + 1]) != checksum_range(buf, pos, end):
                 c.checksum_errors += 1
                 c.bytes_skipped += 1
                 pos += 1
@@ -201,6 +217,7 @@ class StreamParser:
                 c.packets += 1
                 pos = stop
                 continue
+            head = buf[pos:end]
             fields = split_fields(memoryview(head)[HEADER_LEN:])
             if fields is None:
                 c.malformed_packets += 1
@@ -225,9 +242,8 @@ def _valid_packet_follows(buf: bytearray, start: int, n: int) -> bool:
     while 0 <= q <= n - HEADER_LEN - CHECKSUM_LEN:
         end = q + HEADER_LEN + buf[q + 3]
         if end + CHECKSUM_LEN <= n:
-            head = buf[q:end]
-            if ((buf[end] << 8) | buf[end + 1]) == checksum(head) and (
-                split_fields(memoryview(head)[HEADER_LEN:]) is not None
+            if ((buf[end] << 8) | buf[end + 1]) == checksum_range(buf, q, end) and (
+                split_fields(memoryview(buf[q:end])[HEADER_LEN:]) is not None
             ):
                 return True
         q = buf.find(SYNC, q + 1)
