@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv test lint clean install demo bench faults soak
+.PHONY: venv test lint clean install demo bench bench-decode faults soak
 
 venv: $(STAMP)
 
@@ -32,6 +32,11 @@ bench: $(STAMP)
 	@test -x .venv/osl/bin/python || $(PY) tools/bench/run.py --setup-osl || \
 	  echo "opensourceleg could not be installed: its row will say so"
 	$(PY) tools/bench/run.py --seconds $(BENCH_S)
+
+# Decode cost per UART/CAN frame and per IMU packet, before (merge base with main) and after
+# (this tree), timed and counted by callgrind (bench/decode_bench.py; ~5 min).
+bench-decode: $(STAMP)
+	$(PY) bench/decode_bench.py --callgrind
 
 # The fault-injection matrix on every available link, as deployed (tools/faults/run.py).
 faults: $(STAMP)

@@ -75,3 +75,22 @@ def test_merge_keeps_layout_and_replaces_by_name(tmp_path):
 def test_bad_run_name_rejected():
     with pytest.raises(ValueError, match="REFERENCE-RATE"):
         run.split_name("tick")
+
+
+def test_decode_bench_runs_both_trees_and_reports_every_case(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("needs a git checkout (the 'before' tree is exported with git archive)")
+    out = tmp_path / "decode.json"
+    r = subprocess.run([sys.executable, str(REPO / "bench" / "decode_bench.py"), "--rounds", "1",
+                        "--n", "50", "--base", "HEAD", "--cases", "uart_pair,imu_packet",
+                        "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert set(res["cases"]) == {"uart_pair", "imu_packet"}
+    for row in res["cases"].values():
+        assert row["before"]["median_ns"] > 0 and row["after"]["p99_ns"] > 0
+    assert "uart_pair" in r.stdout and "ratio" in r.stdout

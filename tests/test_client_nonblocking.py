@@ -10,6 +10,8 @@ import select
 import threading
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 
@@ -40,6 +42,16 @@ def _stream() -> tuple[bytes, int]:
     return stream, len(stream)
 
 
+@contextmanager
+def _pipe() -> Iterator[tuple[int, int]]:
+    r, w = os.pipe()
+    try:
+        yield r, w
+    finally:
+        os.close(w)
+        os.close(r)
+
+
 def _assert_pair(pair) -> None:
     assert (pair.position_l_rad, pair.velocity_l_rad_s, pair.torque_l_nm) == \
         pytest.approx((0.25, -1.5, 2.0))
@@ -51,8 +63,7 @@ def _assert_pair(pair) -> None:
 def test_uart_stream_split_at_every_position_completes_the_pair_exactly_once():
     stream, end = _stream()
     for cut in range(len(stream) + 1):
-        r, w = os.pipe()
-        try:
+        with _pipe() as (r, w):
             client = Stm32Client(UartTransport(r, name="pipe"), snapshots=False)
             completed = []
             stamps = []
@@ -72,15 +83,11 @@ def test_uart_stream_split_at_every_position_completes_the_pair_exactly_once():
             assert client.joint_states is None  # snapshots off: nothing allocated per pair
             h = client.health
             assert h.decode_errors == 0 and h.frames_rx == 4 and h.joint_states_rx == 1
-        finally:
-            os.close(w)
-            os.close(r)
 
 
 def test_uart_byte_by_byte_and_snapshots_still_published():
     stream, _ = _stream()
-    r, w = os.pipe()
-    try:
+    with _pipe() as (r, w):
         seen = []
         client = Stm32Client(UartTransport(r, name="pipe"), on_joint_states=seen.append)
         counts = []
@@ -93,16 +100,12 @@ def test_uart_byte_by_byte_and_snapshots_still_published():
         assert js is not None and seen == [js] and js.echo_counter == 77
         assert js.left.position_rad == client.pair.position_l_rad
         assert js.rx_ns == client.pair.rx_ns
-    finally:
-        os.close(w)
-        os.close(r)
 
 
 def test_receive_and_read_available_share_one_parser():
     """Frames a blocking receive() already took off the line still reach read_available()."""
     stream, _ = _stream()
-    r, w = os.pipe()
-    try:
+    with _pipe() as (r, w):
         t = UartTransport(r, name="pipe")
         os.write(w, stream)
         first = t.receive(1.0)
@@ -111,9 +114,6 @@ def test_receive_and_read_available_share_one_parser():
         assert client.read_available() == 1
         _assert_pair(client.pair)
         assert client.mcu_time is not None
-    finally:
-        os.close(w)
-        os.close(r)
 
 
 def test_virtual_can_wakeup_fd_and_crc8_checked_by_the_client():
