@@ -110,7 +110,7 @@ class JointStates:
     right: JointState
     echo_counter: int  # the sample_counter (host-clocked: the command it answers)
     rx_ns: int  # receipt of the later of the two frames (monotonic ns)
-    cmd_sent_ns: int  # when we sent the command it echoes (0 if not sent by us)
+    cmd_sent_ns: int  # when we sent the command it answers (0: board-clocked, or not ours)
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,11 +168,12 @@ class LinkHealth:
 
 
 class _Pending:
-    __slots__ = ("op", "token", "can_id", "data", "attempts", "next_ns", "future")
+    __slots__ = ("op", "token", "param", "can_id", "data", "attempts", "next_ns", "future")
 
-    def __init__(self, op: Op, token: int, can_id: int, data: bytes) -> None:
+    def __init__(self, op: Op, token: int, param: int, can_id: int, data: bytes) -> None:
         self.op = op
         self.token = token
+        self.param = param
         self.can_id = can_id
         self.data = data
         self.attempts = 0
@@ -477,7 +478,12 @@ class Stm32Client:
     def _on_reply(self, r: Reply) -> None:
         with self._req_lock:
             p = self._pending.pop((r.op, r.token), None)
-        if p is not None and not p.future.done():
+        if p is None:
+            return
+        if (p.param == Param.STREAM_PERIOD_US and r.result == Result.OK
+                and p.op in (Op.SET_CONFIG, Op.GET_CONFIG)):
+            self._set_clocking(r.value)  # here, in the reading thread, before anyone waits
+        if not p.future.done():
             p.future.set_result(r)
 
     def _service(self, now_ns: int) -> None:
@@ -513,7 +519,7 @@ class Stm32Client:
             token = self._token
             can_id, data = codec.encode("REQUEST", {"op": int(op), "token": token,
                                                     "param": int(param), "value": int(value)})
-            p = _Pending(Op(op), token, can_id, data)
+            p = _Pending(Op(op), token, int(param), can_id, data)
             self._pending[(int(op), token)] = p
         self._service(self._clock())
         return p.future
@@ -612,18 +618,13 @@ class Stm32Client:
         if p == Param.NONE:
             raise ValueError("set_config: choose a parameter: " +
                              ", ".join(x.name for x in Param if x != Param.NONE))
-        now = self._ok(Op.SET_CONFIG, p, value, what=f" {p.name}={value}").value
-        if p == Param.STREAM_PERIOD_US:
-            self._set_clocking(now)
-        return now
+        return self._ok(Op.SET_CONFIG, p, value, what=f" {p.name}={value}").value
 
     def get_config(self, param: Param) -> int:
-        now = self._ok(Op.GET_CONFIG, param, 0, what=f" {Param(param).name}").value
-        if Param(param) == Param.STREAM_PERIOD_US:
-            self._set_clocking(now)
-        return now
+        return self._ok(Op.GET_CONFIG, param, 0, what=f" {Param(param).name}").value
 
     def _set_clocking(self, period_us: int) -> None:
+        """The board's REPLY to SET/GET_CONFIG STREAM_PERIOD_US says how it streams now."""
         if period_us != self.stream_period_us:
             self.stream_period_us = period_us
             self._last_echo = None  # board samples and our commands count apart

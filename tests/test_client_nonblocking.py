@@ -264,3 +264,29 @@ def test_clock_sync_follows_the_lower_envelope_and_measures_drift():
     assert s is not None and s - est == pytest.approx(10_000_000, abs=2_000)
     cs.reset()
     assert not cs.synced and cs.drift_ppm is None and cs.sample_host_ns(3, 1000) is None
+
+
+def test_the_clocking_follows_the_boards_reply_whoever_asked():
+    link = FakeLink()
+    c = Stm32Client(link, clock_ns=lambda: link.t, snapshots=False)
+
+    def reply_to_last(result: int, value: int) -> None:
+        req = codec.decode(*link.sent[-1])[1]
+        link.push_msg("REPLY", op=req["op"], token=req["token"], result=result, value=value)
+
+    fut = c.submit(Op.SET_CONFIG, Param.STREAM_PERIOD_US, 1000)  # as an asyncio caller would
+    reply_to_last(Result.REFUSED_STATE, 0)
+    c.read_available()
+    assert fut.result(0).result == Result.REFUSED_STATE and c.stream_period_us == 0
+    fut = c.submit(Op.SET_CONFIG, Param.STREAM_PERIOD_US, 1000)
+    reply_to_last(Result.OK, 1000)
+    c.read_available()
+    assert fut.result(0).value == 1000 and c.stream_period_us == 1000
+    fut = c.submit(Op.SET_CONFIG, Param.CMD_TIMEOUT_MS, 1000)  # another key: no change
+    reply_to_last(Result.OK, 0)
+    c.read_available()
+    assert c.stream_period_us == 1000
+    fut = c.submit(Op.GET_CONFIG, Param.STREAM_PERIOD_US)
+    reply_to_last(Result.OK, 0)
+    c.read_available()
+    assert c.stream_period_us == 0

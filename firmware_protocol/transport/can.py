@@ -38,6 +38,12 @@ FrameSink = Callable[[int, Any, int, int, int], None]
 VIRTUAL_RX_QUEUE = 4096
 
 
+def _usable(msg: can.Message) -> bool:
+    """A classic 8-byte data frame with an 11-bit id: the only kind this protocol sends."""
+    return not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd
+                or msg.dlc != 8)
+
+
 class VirtualWakeup:
     """An eventfd that python-can's virtual bus signals whenever it delivers to ``bus``.
 
@@ -145,23 +151,31 @@ class CanTransport:
             raise TransportClosed(f"{self.name}: closed")
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
-            try:
-                msg = self.bus.recv(timeout_s)
-            except (can.CanError, OSError, ValueError, TypeError) as e:
-                if self._closed:
-                    raise TransportClosed(f"{self.name}: closed") from e
-                raise TransportClosed(f"{self.name}: receive failed: {e}") from e
+            msg = self._recv(timeout_s)
             if msg is None:
                 return None
             rx_ns = time.monotonic_ns()
-            if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd
-                    or msg.dlc != 8):
-                self._stats["bad_frames"] += 1
-            else:
+            if _usable(msg):
                 self._stats["frames_rx"] += 1
                 return Received(msg.arbitration_id, bytes(msg.data), rx_ns)
+            self._stats["bad_frames"] += 1
             if deadline is not None:
                 timeout_s = max(0.0, deadline - time.monotonic())
+
+    def _deliver(self, msg: can.Message, sink: FrameSink, rx_ns: int) -> int:
+        if not _usable(msg):
+            self._stats["bad_frames"] += 1
+            return 0
+        sink(msg.arbitration_id, msg.data, 0, 8, rx_ns)
+        return 1
+
+    def _recv(self, timeout_s: float | None) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout_s)
+        except (can.CanError, OSError, ValueError, TypeError) as e:
+            if self._closed:
+                raise TransportClosed(f"{self.name}: closed") from e
+            raise TransportClosed(f"{self.name}: receive failed: {e}") from e
 
     def read_available(self, sink: FrameSink) -> int:
         """Non-blocking: hand every frame waiting to ``sink(can_id, data, 0, dlc, rx_ns)``;
@@ -172,31 +186,11 @@ class CanTransport:
         if self._wakeup is not None:
             msgs = self._wakeup.drain()
             rx_ns = time.monotonic_ns()
-            for msg in msgs:
-                if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
-                        or msg.is_fd or msg.dlc != 8):
-                    self._stats["bad_frames"] += 1
-                    continue
-                n += 1
-                sink(msg.arbitration_id, msg.data, 0, 8, rx_ns)
-            self._stats["frames_rx"] += n
-            return n
-        recv = self.bus.recv
-        while True:
-            try:
-                msg = recv(0.0)
-            except (can.CanError, OSError, ValueError, TypeError) as e:
-                if self._closed:
-                    raise TransportClosed(f"{self.name}: closed") from e
-                raise TransportClosed(f"{self.name}: receive failed: {e}") from e
-            if msg is None:
-                break
-            if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd
-                    or msg.dlc != 8):
-                self._stats["bad_frames"] += 1
-                continue
-            n += 1
-            sink(msg.arbitration_id, msg.data, 0, 8, time.monotonic_ns())
+            for queued in msgs:
+                n += self._deliver(queued, sink, rx_ns)
+        else:
+            while (msg := self._recv(0.0)) is not None:
+                n += self._deliver(msg, sink, time.monotonic_ns())
         self._stats["frames_rx"] += n
         return n
 
