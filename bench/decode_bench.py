@@ -11,7 +11,10 @@ call / 2) or per packet, and the after/before ratio of the medians.
                                  [--json OUT]
 
 ``--callgrind`` also counts instructions under valgrind (deterministic, unlike the clock on a
-shared machine): each case runs with n and with 0 calls, the difference divided by n.
+shared machine): each case runs n calls once as measured and once with the call replaced by
+the cheapest way to take its input off (nothing, a raw os.read, or a queue get); the
+difference divided by n is the call's user-space instructions (system calls count only their
+user-space side).
 
 Cases (what one call does):
   uart_pair         2 UART frames (a JOINT_STATE pair) from a chunk in memory to decoded state
@@ -51,7 +54,8 @@ PER_CALL = {"uart_pair": 2, "uart_pair_io": 2, "can_pair": 2}  # frames per call
 
 # ------------------------------------------------------------------------------ worker side
 # Runs inside a worker process whose sys.path starts with the tree under test. Each builder
-# returns (prepare, call): prepare() is untimed (puts input where the call finds it).
+# returns (prepare, call[, discard]): prepare() is untimed (puts input where the call finds
+# it); discard() takes that input off at the least cost (for instruction counts).
 
 def _has_cycle_api() -> bool:
     from firmware_protocol.client import Stm32Client
@@ -149,7 +153,7 @@ def build_uart_pair_io(after: bool):
             while rx is not None:
                 on_frame(rx)
                 rx = t.receive(0.0)
-    return prepare, call
+    return prepare, call, lambda: os.read(r, 4096)
 
 
 def _virtual_pair(after: bool):
@@ -193,7 +197,12 @@ def build_can_pair(after: bool):
             while rx is not None:
                 on_frame(rx)
                 rx = host.receive(0.0)
-    return prepare, call
+    q = host.bus.queue
+
+    def discard():
+        q.get_nowait()
+        q.get_nowait()
+    return prepare, call, discard
 
 
 def build_can_send(after: bool):
@@ -278,18 +287,22 @@ def build_imu_packet_io(after: bool):
         def call():  # the reader thread's loop body
             if select.select([r], [], [], 0.05)[0]:
                 feed(os.read(r, 4096), clock())
-    return prepare, call
+    return prepare, call, lambda: os.read(r, 4096)
 
 
-def worker(case: str, after: bool, n: int, timing: bool) -> dict:
-    prepare, call = globals()["build_" + case](after)
-    for _ in range(min(n, 2000)):  # warm up (caches, first-call paths)
+def worker(case: str, after: bool, n: int, mode: str) -> dict:
+    """mode: "time" (per-call ns), "count" (n calls) or "discard" (n discards)."""
+    built = globals()["build_" + case](after)
+    prepare, call = built[0], built[1]
+    discard = built[2] if len(built) > 2 else (lambda: None)
+    for _ in range(500):  # warm up (caches, first-call paths), the same in every mode
         prepare()
         call()
-    if not timing:
+    if mode != "time":
+        fn = call if mode == "count" else discard
         for _ in range(n):
             prepare()
-            call()
+            fn()
         return {"case": case, "n": n}
     pc = time.perf_counter_ns
     empty = []
@@ -330,8 +343,8 @@ def _pct(xs: list[float], q: float) -> float:
 
 def _instructions(tree: Path, case: str, n: int) -> float | None:
     counts = []
-    for k in (0, n):
-        r = _run(tree, [case, "--n", str(k), "--count"], valgrind=True)
+    for mode in ("discard", "count"):
+        r = _run(tree, [case, "--n", str(n), "--mode", mode], valgrind=True)
         line = [x for x in r.stderr.splitlines() if "Collected :" in x]
         if r.returncode != 0 or not line:
             return None
@@ -351,12 +364,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the figures here")
     ap.add_argument("--worker", nargs="?", const="", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--tree", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--count", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default="time", help=argparse.SUPPRESS)
     args, rest = ap.parse_known_args(argv)
     if args.worker is not None:
         case = rest[0] if rest else args.worker
         after = _has_cycle_api()
-        print(json.dumps(worker(case, after, args.n, timing=not args.count)))
+        print(json.dumps(worker(case, after, args.n, args.mode)))
         return 0
     cases = [c for c in args.cases.split(",") if c]
     bad = [c for c in cases if c not in CASES]
