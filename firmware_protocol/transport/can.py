@@ -201,7 +201,7 @@ class CanTransport:
             self._fd_known = True
             try:
                 fd = self.bus.fileno()
-            except (NotImplementedError, AttributeError, OSError):
+            except (NotImplementedError, AttributeError, OSError, can.CanError):
                 fd = None
             if not (isinstance(fd, int) and fd >= 0):
                 fd = None
