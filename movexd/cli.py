@@ -157,8 +157,9 @@ def _override(cfg: Config, args: argparse.Namespace) -> Config:
 def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> None:
     n = rec.n
     out = {"period_ns": period_ns, "n": n,
-           "deadline_ns": list(rec.deadline[:n]), "wake_ns": list(rec.wake[:n]),
-           "cost_ns": list(rec.cost[:n]), "latency_ns": list(rec.latency[:n]), **extra}
+           "ref_ns": list(rec.ref[:n]), "wake_ns": list(rec.wake[:n]),
+           "cost_ns": list(rec.cost[:n]), "latency_ns": list(rec.latency[:n]),
+           "thread_cpu": [[t, cpu] for t, cpu in rec.cpu], **extra}
     path.write_text(json.dumps(out))
 
 

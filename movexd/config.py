@@ -34,6 +34,7 @@ DEFAULT_CONFIG_PATH = Path("/etc/movexd/movexd.yaml")
 MODES = ("off", "zero", "wop", "phi")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 LINK_KINDS = ("can", "uart")
+LINK_CLOCKS = ("board", "host")
 CAN_INTERFACES = ("socketcan", "virtual", "slcan")
 IMU_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 IMU_BAUDS = (9600, 19200, 115200, 230400, 460800, 921600)
@@ -90,6 +91,10 @@ class LinkConfig:
     can: CanLinkConfig = field(default_factory=CanLinkConfig)
     uart: UartLinkConfig = field(default_factory=UartLinkConfig)
     command_timeout_ms: int = 20  # sent to the MCU: it zeroes torque if commands stop
+    # "board": the board samples on its timer at loop.rate_hz and streams the pairs; the cycle
+    # answers each one (docs/daemon.md). "host": the board only answers commands; the daemon's
+    # own timer paces the loop.
+    clock: str = "board"
 
 
 @dataclass(frozen=True, slots=True)
@@ -452,7 +457,7 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     r.unknown(data, "", sections)
 
     # link
-    d = r.section(data, "link", "", ("kind", "can", "uart", "command_timeout_ms"))
+    d = r.section(data, "link", "", ("kind", "can", "uart", "command_timeout_ms", "clock"))
     kind = r.string(d, "kind", "link.", "can", LINK_KINDS)
     dc = r.section(d, "can", "link.", ("interface", "channel", "bitrate"))
     can = CanLinkConfig(
@@ -469,7 +474,8 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
     )
     link = LinkConfig(kind=kind, can=can, uart=uart,
                       command_timeout_ms=int(r.number(d, "command_timeout_ms", "link.", 20, 5, 50,
-                                                      integer=True, unit="ms")))
+                                                      integer=True, unit="ms")),
+                      clock=r.string(d, "clock", "link.", "board", LINK_CLOCKS))
 
     # imu
     d = r.section(data, "imu", "", ("enabled", "port", "baud", "rate_hz", "mounting", "stale_ms"))
@@ -505,6 +511,15 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         mlockall=r.boolean(d, "mlockall", "loop.", True),
         spin_us=int(r.number(d, "spin_us", "loop.", 0, 0, 400, integer=True, unit="µs")),
     )
+    if link.clock == "board":
+        from firmware_protocol.codec import STREAM_PERIOD_US_MAX, STREAM_PERIOD_US_MIN
+
+        us = 1e6 / loop.rate_hz
+        if us != int(us) or not STREAM_PERIOD_US_MIN <= us <= STREAM_PERIOD_US_MAX:
+            r.bad("loop.rate_hz", loop.rate_hz,
+                  f"with link.clock: board, a rate whose period is a whole number of µs from "
+                  f"{STREAM_PERIOD_US_MIN} to {STREAM_PERIOD_US_MAX} (the board's timer), e.g. "
+                  "500 or 1000 Hz; or link.clock: host")
     if loop.spin_us * 2000 >= loop.period_ns:
         r.bad("loop.spin_us", loop.spin_us, "less than half the loop period")
 

@@ -29,12 +29,14 @@ from .control import ControlServer
 from .control import Refused as ControlRefused
 from .control.server import current_peer, socket_in_use
 from .controller import ControllerFileError, ControllerSpec, load_controller
-from .daemon import BenchRecorder, Daemon
+from .cycle import BenchRecorder
+from .daemon import Daemon
 from .imu import ImuError, MountingCalibration
 from .instance import DeviceLocks, InstanceLocked, device_key, lock_dir
 from .logging import configure as configure_logging
 from .logging import get_logger
-from .loop import ThreadTickSource, apply_realtime, helper_fifo
+from .loop import apply_realtime, helper_fifo
+from .mcu import McuSession
 from .safety import FaultKind, Mode
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
@@ -42,6 +44,7 @@ from .signals import install_loop_handlers
 from .signals import name as signal_name
 from .units import shown
 
+SWITCH_INTERVAL_S = 0.0005
 TELEMETRY_MIN_INTERVAL_S = 0.05  # `telemetry` requests: 20 a second in all (monitor: 4)
 # requests that change nothing: not operator events (movex-live alone asks 10 times a second)
 READ_ONLY_OPS = frozenset({"status", "faults", "telemetry"})
@@ -170,7 +173,6 @@ class Runtime:
         self.imu_session: Any = None
         self.telemetry: Any = None
         self.daemon: Daemon | None = None
-        self.tick_source: ThreadTickSource | None = None
         self.server: ControlServer | None = None
         self.notifier = Notifier()
         self.started_ns = time.monotonic_ns()
@@ -179,6 +181,7 @@ class Runtime:
         self.locks: DeviceLocks | None = None
         self.sync_pulse: Any = None
         self._ready_sent = False
+        self.ready_ms: float | None = None
         self._mcu_answered = False
         self._not_ready_logged = False
         self._telemetry_lock = asyncio.Lock()
@@ -239,21 +242,24 @@ class Runtime:
                 raise StartupError("--sim-inject, --sim-mode and --sim-still need --sim",
                                    exit_code=2)
             transport = self._open_link()
-        self.client = client = Stm32Client(transport).start()
+        # no reader thread: until the cycle thread takes the link over, the handshake reads
+        # it itself; from then on the cycle thread reads, decodes and answers
+        self.client = client = Stm32Client(transport, snapshots=False)
+        session = McuSession(client, cfg)
         handshake_error = None
         self._mcu_answered = False
         try:
-            ident = client.handshake(timeout_s=2.0)
-            client.set_config(codec.Param.CMD_TIMEOUT_MS, cfg.link.command_timeout_ms)
+            ident = session.handshake(timeout_s=2.0)
             self.log.info("mcu_handshake", firmware=".".join(map(str, ident.fw_version)),
                           protocol=".".join(map(str, ident.proto_version)),
                           reset_cause=ident.reset_cause.name,
-                          command_timeout_ms=cfg.link.command_timeout_ms)
+                          command_timeout_ms=cfg.link.command_timeout_ms,
+                          clock=cfg.link.clock, stream_period_us=session.stream_period_us)
         except (HandshakeError, RequestError) as e:
             handshake_error = str(e)
             # a board that answered with another version or schema is up; one that did not
             # answer at all may not be (see _not_ready)
-            self._mcu_answered = isinstance(e, HandshakeError)
+            self._mcu_answered = session.answered
             self.log.error("mcu_handshake_failed", error=handshake_error, link=transport.name)
 
         # IMU
@@ -265,7 +271,7 @@ class Runtime:
 
                 self.imu_session = ImuSession.open(port, baud=cfg.imu.baud,
                                                    rate_hz=cfg.imu.rate_hz, timeout_s=0.3)
-                imu_reader = self.imu_session.start_reader()
+                imu_reader = self.imu_session.cycle_reader()
                 self.log.info("imu_streaming", port=port, rate_hz=cfg.imu.rate_hz,
                               baud=cfg.imu.baud)
             except (ImuError, OSError) as e:
@@ -290,25 +296,22 @@ class Runtime:
             bench = BenchRecorder(int(dur * cfg.loop.rate_hz * 1.2) + 1000)
         self.daemon = d = Daemon(cfg, client, specs, imu_reader=imu_reader, imu_error=imu_error,
                                  calibration=cal, telemetry=self.telemetry,
-                                 log=get_logger("tick"), bench=bench)
+                                 log=get_logger("tick"), bench=bench, session=session)
         if handshake_error is not None:
-            d.trip(FaultKind.HANDSHAKE, handshake_error, time.monotonic_ns())
+            d.stepper.trip(FaultKind.HANDSHAKE, handshake_error, time.monotonic_ns())
+            d._faults_found(d.stepper.new_faults[:])  # no loop yet: logged at once
+            d.stepper.new_faults.clear()
         if self.sim is not None:
             self.sim.post = d.post
 
-        # Real time: memory locked; every thread SCHED_FIFO a little below the tick thread.
-        # The helper threads must be real-time too: the tick needs the GIL, and a GIL holder
-        # preempted by some other process (SCHED_OTHER) would stall the tick for as long as
-        # that process runs (priority inversion through the GIL; seen here as 50 ms gaps and
-        # firmware command timeouts on a loaded host).
+        # Real time: memory locked; every thread SCHED_FIFO a little below the cycle thread.
+        # The other threads must be real-time too: the cycle needs the GIL, and a GIL holder
+        # preempted by some other process (SCHED_OTHER) would stall it for as long as that
+        # process runs (priority inversion through the GIL).
         prio = cfg.loop.sched_fifo_priority
         self.grant = apply_realtime(fifo_priority=None if prio is None else max(1, prio - 10),
                                     cpu=cfg.loop.cpu, mlockall=cfg.loop.mlockall,
                                     whole_process=True)
-        self.tick_source = ThreadTickSource(
-            cfg.loop.period_ns, d.tick, overrun_fault_count=cfg.loop.overrun_fault_count,
-            on_fault=d.on_overrun_fault, fifo_priority=cfg.loop.sched_fifo_priority,
-            cpu=cfg.loop.cpu, spin_ns=cfg.loop.spin_us * 1000)
 
     def _start_sim(self, gait_t0: int) -> Any:
         from firmware_protocol.sim.gait import FourierGait, StillStance
@@ -426,7 +429,7 @@ class Runtime:
     # ------------------------------------------------------------------ serve
     async def serve(self) -> int:
         d, cfg = self.daemon, self.cfg
-        assert d is not None and self.tick_source is not None
+        assert d is not None
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
 
@@ -456,22 +459,25 @@ class Runtime:
             return 3
         if self.server.group_warning:
             self.log.warning("control_group", note=self.server.group_warning)
-        d.scheduler = self.tick_source.start()
-        # Every other thread (asyncio, link and IMU readers, telemetry, simulators, and
-        # threads started since, such as numpy's BLAS) runs FIFO just below the tick: see
-        # movexd.loop.helper_fifo for why. Without the privilege they stay as they are.
-        tick_ids = {t.native_id for t in threading.enumerate() if t.name == "movexd-tick"}
+        # a short switch interval: the cycle thread waits at most this long for the GIL when
+        # another thread holds it (CPython's default is 5 ms, two periods)
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        d.start()
+        grant = d.cycle.grant
+        # Every other thread (asyncio, telemetry, simulators, and threads started since, such
+        # as numpy's BLAS) runs FIFO just below the cycle: see movexd.loop.helper_fifo for
+        # why. Without the privilege they stay as they are.
+        cycle_ids = {t.native_id for t in threading.enumerate() if t.name == "movexd-cycle"}
         prio = cfg.loop.sched_fifo_priority
         helpers_rt = 0
-        if prio is not None and self.tick_source.grant is not None and \
-                self.tick_source.grant.sched_fifo_priority is not None:
+        if prio is not None and grant is not None and grant.sched_fifo_priority is not None:
             helpers_rt = sum(helper_fifo(int(tid), max(1, prio - 10))
                              for tid in os.listdir("/proc/self/task")
-                             if int(tid) not in tick_ids)
+                             if int(tid) not in cycle_ids)
         self.log.info("ready", socket=str(cfg.control.socket), rate_hz=cfg.loop.rate_hz,
+                      clock=cfg.link.clock,
                       realtime=self.grant.as_dict() if self.grant else None,
-                      tick_thread=(self.tick_source.grant.as_dict()
-                                   if self.tick_source.grant else None),
+                      cycle_thread=grant.as_dict() if grant else None,
                       imu=d.imu is not None, sim=bool(self.args.sim),
                       helper_threads_fifo=helpers_rt,
                       startup_ms=round((time.monotonic_ns() - self.started_ns) / 1e6, 1))
@@ -526,7 +532,7 @@ class Runtime:
                 rate = (d.ticks - last_ticks) / (t - last_t)
                 last_ticks, last_t = d.ticks, t
                 print(self._status_line(rate), flush=True)
-                d.peak_tau = 0.0
+                d.stepper.peak_tau = 0.0
                 next_line += interval
 
     def _not_ready(self) -> str | None:
@@ -550,6 +556,7 @@ class Runtime:
         why = self._not_ready()
         if why is None:
             self._ready_sent = True
+            self.ready_ms = round((time.monotonic_ns() - self.started_ns) / 1e6, 1)
             self.notifier.ready(self._status_text())
         elif not self._not_ready_logged:
             self._not_ready_logged = True
@@ -569,14 +576,14 @@ class Runtime:
         d = self.daemon
         assert d is not None
         s = d.safety
-        sched = d.scheduler.stats() if d.scheduler else {"overruns": 0}
+        st = d.stepper
         f = s.fault
         el = (time.monotonic_ns() - self.started_ns) / 1e9
         tel = d.telemetry.dropped if d.telemetry is not None else "off"
         return (f"[{el:6.1f}s] mode={s.target_mode.value:<4} LOA={s.loa * 100:5.1f}% "
-                f"rate={rate:6.1f}Hz overruns={sched['overruns']} "
-                f"peak|tau|={d.peak_tau:5.2f}Nm theta_r={d.theta_r:+.3f} phi="
-                + (f"{d.phi:+.3f}" if math.isfinite(d.phi) else "  n/a ")
+                f"rate={rate:6.1f}Hz overruns={d.cycle.overruns} "
+                f"peak|tau|={st.peak_tau:5.2f}Nm theta_r={st.theta_r:+.3f} phi="
+                + (f"{st.phi:+.3f}" if math.isfinite(st.phi) else "  n/a ")
                 + f" dropped={tel} fault=" + (f"{f.kind.value} ({f.detail})" if f else "none"))
 
     async def _shutdown(self) -> None:
@@ -585,17 +592,17 @@ class Runtime:
         self.notifier.stopping("fading out")
         t0 = time.monotonic()
         try:
-            await d.run_in_tick(d.safety.disarm, timeout_s=0.5)
+            await d.request("disarm", timeout_s=0.5)
         except SafetyRefused:
             pass
-        # wait for the fade (≤ ramps.stop_fade_s) and the MCU disarm the tick then sends
+        # wait for the fade (≤ ramps.stop_fade_s) and the MCU disarm the cycle then sends
         while (d.safety.armed or d.mcu_armed) and time.monotonic() - t0 < 0.6:
             await asyncio.sleep(0.005)
         fade_s = time.monotonic() - t0
         if self.server is not None:
             await self.server.close()
         self._teardown()
-        sched = d.scheduler.stats() if d.scheduler else {}
+        sched = d.cycle.stats()
         summary = {"ticks": d.ticks, **{k: sched.get(k) for k in ("overruns", "missed")},
                    "seconds": round((time.monotonic_ns() - self.started_ns) / 1e9, 2),
                    "fade_s": round(fade_s, 3),
@@ -605,18 +612,18 @@ class Runtime:
         self.log.info("stopped", **summary)
         if self.args.sim or self.args.duration is not None:
             print("summary: " + " ".join(f"{k}={v}" for k, v in summary.items()), flush=True)
-        if self.args.bench_json is not None and d.bench is not None:
+        if self.args.bench_json is not None and d.cycle.bench is not None:
             from .cli import write_bench
 
             ru = resource.getrusage(resource.RUSAGE_SELF)
-            write_bench(self.args.bench_json, d.bench, self.cfg.loop.period_ns,
+            write_bench(self.args.bench_json, d.cycle.bench, self.cfg.loop.period_ns,
                         {"cpu_s": ru.ru_utime + ru.ru_stime, "rss_mb": ru.ru_maxrss / 1024,
-                         "seconds": summary["seconds"]})
+                         "seconds": summary["seconds"], "clock": self.cfg.link.clock,
+                         "ready_ms": self.ready_ms})
 
     def _teardown(self) -> None:
-        if self.tick_source is not None:
-            self.tick_source.stop()
-            self.tick_source = None
+        if self.daemon is not None:
+            self.daemon.stop()  # the cycle thread gives the link back
         c = self.client
         if c is not None:
             try:
@@ -702,7 +709,7 @@ class Runtime:
                 kg = None if raw_kg is None else float(raw_kg) + 0.0
                 if kg is not None:
                     new_kg = kg
-                    await d.run_in_tick(lambda: s.set_body_mass(new_kg))
+                    await d.set_mass(new_kg)
                 d.subject_id = sid
                 return {"subject": sid, "mass_kg": s.body_mass_kg,
                         "message": f"subject {sid}" + (f", body mass {shown(kg, 'kg')}"
@@ -721,13 +728,13 @@ class Runtime:
                                          f"maximum of {shown(lmax * 100, '%')} "
                                          "(limits.loa_max_percent)")
                 # pct/100 can land one rounding step above the maximum it equals
-                await d.run_in_tick(lambda: s.request_loa(min(pct / 100.0, lmax)))
+                await d.set_loa(min(pct / 100.0, lmax))
                 return {"loa_target_percent": pct,
                         "message": f"LOA target {shown(pct, '%')} (ramping at "
                                    f"{shown(self.cfg.ramps.loa_rate_per_s * 100, '%/s')})"}
             if op == "mass":
                 kg = float(args["kg"]) + 0.0
-                await d.run_in_tick(lambda: s.set_body_mass(kg))
+                await d.set_mass(kg)
                 return {"mass_kg": kg, "message": f"body mass {shown(kg, 'kg')}"}
             if op == "clear":
                 r = await d.clear()

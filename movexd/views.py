@@ -16,7 +16,7 @@ __all__ = ["plain", "render_status", "render_faults", "render_monitor", "sparkli
 
 # Key suffix -> unit shown after the value (longest suffixes first).
 _UNITS = (("_percent", "%"), ("_nm", "N·m"), ("_kg", "kg"), ("_hz", "Hz"), ("_ms", "ms"),
-          ("_mb", "MB"), ("_rad_s", "rad/s"), ("_rad", "rad"), ("_s", "s"))
+          ("_mb", "MB"), ("_rad_s", "rad/s"), ("_rad", "rad"), ("_j", "J"), ("_s", "s"))
 
 
 def _number(v: float, digits: int = 4) -> str:

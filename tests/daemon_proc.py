@@ -23,9 +23,6 @@ from movexd.control.client import ControlClient, ControlError, Unreachable
 from movexd.telemetry.reader import read_logs
 
 REPO = Path(__file__).resolve().parents[1]
-FLAG_FAULT = 4
-FLAG_MCU_ARMED = 16
-FLAG_CROSSFADE = 32
 
 
 def sim_config(tmp: Path, overrides: dict[str, Any] | None = None) -> tuple[Path, dict[str, Any]]:

@@ -20,8 +20,9 @@ import pytest
 
 from movexd.control.client import ControlError
 from movexd.controller import ControllerSpec, basis, load_controller
+from movexd.telemetry.record import FLAG_CROSSFADE, FLAG_FAULT, FLAG_MCU_ARMED
 
-from .daemon_proc import FLAG_CROSSFADE, FLAG_FAULT, FLAG_MCU_ARMED, REPO, DaemonProc, tau_peak
+from .daemon_proc import REPO, DaemonProc, tau_peak
 
 # removing each injected cause (the simulated world, not the daemon)
 ALL_OK = ("encoder-resume", "angle-ok", "hw-fault-clear", "imu-resume", "imu-unmute")
@@ -29,7 +30,10 @@ ALL_OK = ("encoder-resume", "angle-ok", "hw-fault-clear", "imu-resume", "imu-unm
 
 # Other work shares this host's two vCPUs (test suites, other daemons): thresholds with room
 # for a loaded host, so that only the injected faults trip (detection takes longer in ticks).
-TOLERANT = {"limits": {"stale_joint_ms": 60.0}, "imu": {"stale_ms": 60.0},
+# The joint limit stays below the board's command timeout (50 ms in sim.yaml): with the board
+# streaming on its own clock, pairs that stop leave the daemon nothing to answer, and its
+# staleness must win the race against the board's own timeout, as on the Pi (10 < 20 ms).
+TOLERANT = {"limits": {"stale_joint_ms": 40.0}, "imu": {"stale_ms": 60.0},
             "loop": {"overrun_fault_count": 8}}
 
 

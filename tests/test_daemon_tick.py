@@ -95,7 +95,7 @@ def until_apply_posted(r: TickRig) -> None:
     for _ in range(500):
         r.loop.run_until_complete(asyncio.sleep(0))
         started = started or r.d._cal_window is not None
-        if started and r.d._cal_window is None and r.d.inbox:
+        if started and r.d._cal_window is None and r.d.cycle.inbox:
             return
         r.step()
     raise AssertionError("the calibration never posted its apply")
@@ -124,9 +124,9 @@ def test_calibration_judged_at_the_tick_that_applies_it(tmp_path):
     r.step(5)
     cal = r.start(r.d.calibrate(seconds=0.1))
     until_apply_posted(r)
-    apply = r.d.inbox.pop()  # put an arm ahead of it, in this same tick
-    r.d.post(r.d.safety.arm)
-    r.d.inbox.append(apply)
+    apply = r.d.cycle.inbox.pop()  # put an arm ahead of it, in this same tick
+    r.d.cycle.post_request("arm")
+    r.d.cycle.inbox.append(apply)
     r.step()
     with pytest.raises(Refused, match="calibration not applied"):
         r.until(cal)
@@ -156,7 +156,7 @@ def test_an_applied_calibration_moves_theta_without_a_jump_fault(tmp_path):
     r.request(r.d.calibrate(seconds=0.1))
     r.step(20)
     assert r.fault() is None
-    assert abs(r.d.theta_l) < 1e-3 and abs(r.d.theta_r) < 1e-3
+    assert abs(r.d.stepper.theta_l) < 1e-3 and abs(r.d.stepper.theta_r) < 1e-3
     r.close()
 
 

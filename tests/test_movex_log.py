@@ -124,7 +124,7 @@ def test_export_parquet_message_or_file(tmp_path, capsys):
 
 def _session(d, stride_s=1.1):
     """zero 4 s, phi at 20 % to 12 s, phi at 35 % to 20 s (a fault at 18 s), with events."""
-    from movexd.daemon import FLAG_FAULT
+    from movexd.telemetry.record import FLAG_FAULT
     w = TelemetryWriter(d, {"daemon_version": "0.1.0",
                             "config": {"subject": {"body_mass_kg": 75.0}}},
                         buffer_records=20_000, flush_interval_s=0.01).start()

@@ -78,7 +78,8 @@ def test_status_text_and_json(walking):
     for needle in ("off, disarmed", "LOA:", "body mass:", "75 kg", "controllers:", "wop.yaml",
                    "loop:", "500 Hz", "overruns", "sensors:", "joint state", "ms old",
                    "hip angles:", "thigh angle:", "torque:", "N·m", "faults:", "none active",
-                   "telemetry:", "0 dropped", "versions:", "firmware 0.", "protocol 1."):
+                   "telemetry:", "0 dropped", "versions:", "firmware 0.",
+                   "protocol " + ".".join(map(str, codec.PROTOCOL_VERSION))):
         assert needle in r.stdout, (needle, r.stdout)
     for literal in ("True", "False", "None", "{", "[", "'"):  # words and units, no reprs
         assert literal not in r.stdout, (literal, r.stdout)

@@ -1,10 +1,12 @@
-"""The real Daemon driven tick by tick on an injected clock, with a scripted board and IMU.
+"""The real daemon's cycle driven one cycle at a time on an injected clock, with a scripted board
+and IMU.
 
 No threads, no sockets, no wall-clock slack: each ``step()`` advances the clock one period,
-hands the daemon the joint pair and IMU sample a gait source gives for that instant (as the
-board and the IMU would: wire-quantised positions, the board's velocity, the sensor's noise),
-and runs one ``Daemon.tick``. Requests (mode, LOA, calibrate ...) are awaited on an asyncio loop
-that the rig runs between ticks, so a test can place a request exactly between two ticks.
+writes into the board's joint pair and the IMU's state what a gait source gives for that instant
+(as the board and the IMU would: wire-quantised positions, the board's velocity, the sensor's
+noise), and runs one cycle of the real CycleLoop (requests, the MCU session, the pure step, the
+command). Requests (mode, LOA, calibrate ...) are awaited on an asyncio loop that the rig runs
+between cycles, so a test can place a request exactly between two cycles.
 """
 
 from __future__ import annotations
@@ -16,25 +18,24 @@ from dataclasses import replace
 from typing import Any
 
 from firmware_protocol import codec
-from firmware_protocol.client import JointState, JointStates, LinkHealth, Reply
+from firmware_protocol.client import JointPair, LinkHealth, Reply
 from firmware_protocol.codec import Result
 from firmware_protocol.sim.gait import FourierGait, GaitSample
 from movexd.config import Config
 from movexd.controller import load_controller
 from movexd.daemon import Daemon
 from movexd.imu.attitude import matrix_to_quat
-from movexd.imu.sample import ImuSample
+from movexd.imu.layout import ImuState
 from movexd.imu.sim import (
     REALISTIC_ATTITUDE_NOISE_RAD,
     REALISTIC_GYRO_NOISE_RAD_S,
     SimulatedImu,
 )
-from movexd.loop import Tick
 from tests.daemon_proc import REPO
 
 
 class FakeClient:
-    """What Daemon reads from and sends to Stm32Client, with every command recorded."""
+    """What the cycle and the MCU session read from and send to Stm32Client, recorded."""
 
     def __init__(self, clock) -> None:
         self.clock = clock
@@ -44,10 +45,9 @@ class FakeClient:
         self.mcu_time = None
         self.status = None
         self.schema_crc32 = codec.SCHEMA_CRC32
-        self.joint_states: JointStates | None = None
+        self.pair = JointPair()
         self.sent: list[tuple[float, float, int]] = []
         self.requests: list[str] = []
-        self._echo = 0
 
     @property
     def health(self) -> LinkHealth:
@@ -66,23 +66,34 @@ class FakeClient:
     def send_heartbeat(self) -> int:
         return self.send_torque(0.0, 0.0, 0)
 
+    def fileno(self) -> None:
+        return None
+
     def publish(self, pos_l: float, pos_r: float, vel_l: float, vel_r: float) -> None:
-        self._echo = (self._echo + 1) & 0xFF
+        p = self.pair
         t = self.clock()
-        self.joint_states = JointStates(JointState(pos_l, vel_l, 0.0, self._echo, t),
-                                        JointState(pos_r, vel_r, 0.0, self._echo, t),
-                                        self._echo, t, t - 300_000)
+        p.position_l_rad, p.position_r_rad = pos_l, pos_r
+        p.velocity_l_rad_s, p.velocity_r_rad_s = vel_l, vel_r
+        p.counter = (p.counter + 1) & 0xFF
+        p.rx_ns = t
+        p.sample_ns = t - 300_000
+        p.seq += 1
 
 
 class FakeImu:
     def __init__(self) -> None:
-        self.sample: ImuSample | None = None
+        self.state = ImuState()
 
-    def latest(self) -> ImuSample | None:
-        return self.sample
+    def fileno(self) -> None:
+        return None
 
-    def age_ns(self, now_ns: int) -> int | None:
-        return None if self.sample is None else now_ns - self.sample.recv_ns
+    def publish(self, q, rate, recv_ns: int) -> None:
+        st = self.state
+        st.descriptor_set, st.recv_ns = 0x82, recv_ns
+        st.quaternion, st.angular_rate = q, rate
+        st.attitude_valid = st.rate_valid = True
+        st.filter_state, st.filter_flags = 2, 0
+        st.seq += 1
 
 
 class TickRig:
@@ -122,8 +133,7 @@ class TickRig:
             self.client.publish(pos["l"], pos["r"], vel["l"], vel["r"])
         if self.imu is not None:
             q, rate = self._imu_model._noisy(self.k * self.period_ns / 1e9)
-            self.imu.sample = ImuSample(0x82, self.t_ns - 200_000, q, None, rate, True, True, 2,
-                                        0, None, {})
+            self.imu.publish(q, rate, self.t_ns - 200_000)
 
     # ------------------------------------------------------------------ time
     def step(self, n: int = 1) -> None:
@@ -131,7 +141,8 @@ class TickRig:
             self.t_ns += self.period_ns
             self.k += 1
             self._publish()
-            self.d.tick(Tick(self.k, self.t_ns, self.t_ns, 0, 0, False))
+            self.d.cycle._cycle(self.t_ns, self.t_ns, new_pair=not self.joints_silent,
+                                ref_ns=self.t_ns)
             self.loop.run_until_complete(asyncio.sleep(0))  # let requests advance a step
 
     def start(self, coro: Any) -> asyncio.Task[Any]:
@@ -139,8 +150,7 @@ class TickRig:
         return self.loop.create_task(coro)
 
     def request(self, coro: Any, max_ticks: int = 2000, *, pace_s: float = 0.0) -> Any:
-        """Run a daemon request to completion, ticking meanwhile; returns or raises its result.
-        ``pace_s``: real time per tick, for requests that wait on the wall clock (calibrate)."""
+        """Run a daemon request to completion, ticking meanwhile; returns or raises its result."""
         task = coro if isinstance(coro, asyncio.Task) else self.loop.create_task(coro)
         return self.until(task, max_ticks, pace_s=pace_s)
 
@@ -155,7 +165,8 @@ class TickRig:
 
     @property
     def torque(self) -> tuple[float, float]:
-        return self.d.tau_l, self.d.tau_r
+        st = self.d.stepper
+        return st.tau_l, st.tau_r
 
     def fault(self) -> str | None:
         f = self.d.safety.fault

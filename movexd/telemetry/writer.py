@@ -54,6 +54,7 @@ from movexd.telemetry.record import (
     REC_CLOCK,
     REC_EVENT,
     REC_FAULT,
+    REC_INPUT,
     REC_SYNC,
     RESULTS,
 )
@@ -216,6 +217,14 @@ class TelemetryWriter:
         t, u = self._stamp(time_ns, None)
         return self._put_side({"type": REC_FAULT, "time_ns": t, "utc_ns": u, "kind": str(kind),
                                "detail": str(detail), "values": dict(values or {})})
+
+    def step_input(self, what: str, *, time_ns: int, **data: Any) -> bool:
+        """Record something the control cycle applied beside the sensors (a request, a fault
+        found outside the step), stamped with that cycle's time: what ``movex-log replay``
+        needs to decide as the daemon did."""
+        t, u = self._stamp(time_ns, None)
+        return self._put_side({"type": REC_INPUT, "time_ns": t, "utc_ns": u, "what": str(what),
+                               **data})
 
     def sync_edge(self, level: int, *, time_ns: int, utc_ns: int, seq: int,
                   line: str | None = None) -> bool:

@@ -23,9 +23,8 @@ from typing import Any
 import numpy as np
 
 from movexd.config import MODES
-from movexd.daemon import FLAG_FAULT
 from movexd.telemetry.reader import TelemetryLog
-from movexd.telemetry.record import OP_MARK, OP_SUBJECT
+from movexd.telemetry.record import FLAG_FAULT, OP_MARK, OP_SUBJECT
 from movexd.tools.gait_events import cycles_from_strikes, heel_strikes
 
 __all__ = ["Selection", "parse_when", "parse_loa", "parse_modes", "body_mass_kg",

@@ -21,22 +21,11 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from movexd.config import MODES
-from movexd.daemon import (
-    FLAG_CROSSFADE,
-    FLAG_FAULT,
-    FLAG_IMU_VALID,
-    FLAG_MCU_ARMED,
-    FLAG_SATURATED,
-    FLAG_SLEWED,
-)
-from movexd.telemetry.record import UNITS
+from movexd.telemetry.record import FLAG_NAMES, UNITS
 
 __all__ = ["TICK_TOPICS", "SIDE_SCHEMAS", "FLAG_NAMES", "flag_names", "tick_schemas",
            "tick_message_builder", "EVENTS", "FAULTS", "CLOCK", "SYNC"]
 
-FLAG_NAMES = {FLAG_SATURATED: "saturated", FLAG_SLEWED: "slewed", FLAG_FAULT: "fault",
-              FLAG_IMU_VALID: "imu_valid", FLAG_MCU_ARMED: "mcu_armed",
-              FLAG_CROSSFADE: "crossfade"}
 
 STATE = "/movexd/state"
 EVENTS, FAULTS, CLOCK, SYNC = "/movexd/events", "/movexd/faults", "/movexd/clock", "/movexd/sync"

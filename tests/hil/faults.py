@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from movexd.daemon import FLAG_FAULT
+from movexd.telemetry.record import FLAG_FAULT
 
 from .harness import (
     FLAGS,
@@ -860,8 +860,12 @@ def _sig_name(sg: int) -> str:
 KINDS: dict[str, tuple[Callable[[str, Path], CaseResult], set[str] | None, str]] = {
     # stale windows count from the injection in the simulator's process: replies already in
     # flight (up to two commands) still arrive after it, hence 3 ticks of slack
+    # the board streams on its own clock: with no pairs the daemon has no sample to answer, so
+    # the board's command timeout (50 ms here) zeroes the torque unless the daemon's staleness
+    # limit is shorter, as on the Pi (10 < 20 ms): 30 ms here
     "encoder-stop": (daemon_side(_mcu("encoder-stop"), "stale_joint", _joint_window,
-                                 undo=_undo_mcu("encoder-resume"), slack_ticks=3), None,
+                                 undo=_undo_mcu("encoder-resume"), slack_ticks=3,
+                                 config={"limits.stale_joint_ms": 30.0}), None,
                      "JOINT_STATE frames stop"),
     "imu-stop": (daemon_side(_imu("stop"), "stale_imu", _imu_window, undo=_undo_imu("resume"),
                              slack_ticks=3),

@@ -34,8 +34,7 @@ from typing import Any
 import yaml
 
 from movexd.control.client import ControlClient
-from movexd.daemon import FLAG_FAULT, FLAG_MCU_ARMED
-from movexd.telemetry.record import INDEX
+from movexd.telemetry.record import FLAG_FAULT, FLAG_MCU_ARMED, INDEX
 
 REPO = Path(__file__).resolve().parents[2]
 LINKS = ("uart", "slcan", "virtual", "vcan0")
