@@ -28,7 +28,7 @@ imu:
 
 loop:
   rate_hz: 500               # 100..1000 control rate (1 kHz wants PREEMPT_RT and an isolated core)
-  overrun_fault_count: 5     # 1..1000 consecutive overrun ticks (a deadline missed) are a fault
+  overrun_fault_count: 5     # 1..1000: this many late cycles within twice as many are a fault
   cpu: null                  # null: no pinning; or the CPU number to pin the daemon to (e.g. 3)
   sched_fifo_priority: 80    # null: SCHED_OTHER; or 1..99. Used only when permitted; status says
   mlockall: true             # lock memory so the tick never page-faults (needs LimitMEMLOCK)

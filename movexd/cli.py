@@ -159,7 +159,7 @@ def write_bench(path: Path, rec: Any, period_ns: int, extra: dict[str, Any]) -> 
     out = {"period_ns": period_ns, "n": n,
            "ref_ns": list(rec.ref[:n]), "wake_ns": list(rec.wake[:n]),
            "cost_ns": list(rec.cost[:n]), "latency_ns": list(rec.latency[:n]),
-           "thread_cpu": [[t, cpu] for t, cpu in rec.cpu], **extra}
+           "process_cpu": [list(x) for x in rec.cpu], **extra}
     path.write_text(json.dumps(out))
 
 

@@ -119,7 +119,7 @@ class ImuConfig:
 @dataclass(frozen=True, slots=True)
 class LoopConfig:
     rate_hz: int = 500
-    overrun_fault_count: int = 5  # this many consecutive overrun ticks are a fault
+    overrun_fault_count: int = 5  # this many late cycles within twice as many are a fault
     cpu: int | None = None  # pin the process to this CPU; None: leave affinity alone
     sched_fifo_priority: int | None = 80  # None: stay SCHED_OTHER
     mlockall: bool = True

@@ -14,10 +14,15 @@ Clocking (``link.clock``):
   without a new pair (staleness counts it; the safety layer decides what to send) and the
   board's lateness is counted. Our own lateness is an overrun: a cycle that starts more than a
   period after its pair arrived, or that finds more than one pair waiting (a sample we never
-  answered). ``loop.overrun_fault_count`` of them in a row latch the overrun fault.
+  answered).
 * ``host``: for boards that only answer commands. A periodic timer at absolute deadlines drives
   the cycle, which answers the latest pair (the reply to the previous command), with the
-  DeadlineScheduler's overrun accounting and the optional spin to the deadline.
+  DeadlineScheduler's overrun accounting (a wake that skipped a deadline) and the optional
+  spin to the deadline.
+
+In both, ``loop.overrun_fault_count`` late cycles (N) within the last 2·N latch the overrun
+fault: a run of them, and also a starved process that gets a cycle or two in between its
+stalls (a count of consecutive ones alone would miss that).
 """
 
 from __future__ import annotations
@@ -53,7 +58,8 @@ class BenchRecorder:
     ref: board-clocked, when the pair's last byte was read; host-clocked, the deadline. wake:
     when the cycle started. cost: the cycle's work (step, command, record). latency: from the
     pair's last byte to the command written (-1: no new pair). Every second, the CPU time of
-    each thread of the process (``cpu``: (t_ns, {thread name: cpu ns}))."""
+    the process and of each of its threads (``cpu``: (t_ns, process cpu ns, cycles so far,
+    {thread name: cpu ns}))."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
@@ -62,7 +68,7 @@ class BenchRecorder:
         self.wake = array("q", bytes(8 * capacity))
         self.cost = array("q", bytes(8 * capacity))
         self.latency = array("q", bytes(8 * capacity))
-        self.cpu: list[tuple[int, dict[str, int]]] = []
+        self.cpu: list[tuple[int, int, int, dict[str, int]]] = []
         self._next_cpu_ns = 0
 
     def add(self, ref: int, wake: int, cost: int, latency: int) -> None:
@@ -74,10 +80,10 @@ class BenchRecorder:
             self.latency[i] = latency
             self.n = i + 1
 
-    def maybe_sample_cpu(self, now_ns: int) -> None:
+    def maybe_sample_cpu(self, now_ns: int, cycles: int) -> None:
         if now_ns >= self._next_cpu_ns:
             self._next_cpu_ns = now_ns + 1_000_000_000
-            self.cpu.append((now_ns, thread_cpu_ns()))
+            self.cpu.append((now_ns, time.process_time_ns(), cycles, thread_cpu_ns()))
 
 
 def thread_cpu_ns() -> dict[str, int]:
@@ -132,6 +138,9 @@ class CycleLoop:
         self.imu_lost: str | None = None
         self.link_lost: str | None = None
         self._overrun_faulted = False
+        self._late_window = deque([False] * (2 * cfg.loop.overrun_fault_count),
+                                  maxlen=2 * cfg.loop.overrun_fault_count)
+        self._late_in_window = 0
         self._seen_pairs = 0
         self._imu_seq = 0
         self.scheduler: DeadlineScheduler | None = None
@@ -188,16 +197,17 @@ class CycleLoop:
     # ------------------------------------------------------------------ life cycle
     def start(self) -> CycleLoop:
         self.client.set_external_reader()  # requests wait for this thread to read replies
-        self._timer = TimerFd(nonblocking=True)
+        if not self.board_clocked:
+            self._timer = TimerFd(nonblocking=True)
         self._thread = threading.Thread(target=self._run, name="movexd-cycle", daemon=True)
         self._thread.start()
         self._ready.wait(2.0)
         return self
 
     def stop(self, timeout_s: float = 1.0) -> None:
-        self._stop.set()
+        self._stop.set()  # the board-clocked loop sees it within its supervision deadline
         if self._timer is not None:
-            # wake the poll at once
+            # wake the host-clocked loop at once
             self._timer.arm(time.monotonic_ns() + 1000, 0)
         if self._thread is not None:
             self._thread.join(timeout_s)
@@ -218,8 +228,9 @@ class CycleLoop:
     def reset_overrun_fault(self) -> None:
         self._overrun_faulted = False
         self.consecutive_overruns = 0
-        if self.scheduler is not None:
-            self.scheduler.reset_fault()
+        w = self._late_window
+        w.extend([False] * w.maxlen)  # type: ignore[operator]
+        self._late_in_window = 0
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
@@ -227,74 +238,100 @@ class CycleLoop:
         if cfg.loop.sched_fifo_priority is not None or cfg.loop.cpu is not None:
             self.grant = apply_realtime(fifo_priority=cfg.loop.sched_fifo_priority,
                                         cpu=cfg.loop.cpu, mlockall=False)
-        timer = self._timer
-        assert timer is not None
+        self._ready.set()
+        try:
+            if self.board_clocked:
+                self._run_board()
+            else:
+                self._run_host()
+        except OSError as e:
+            if not self._stop.is_set():
+                raise
+            if e.errno not in (errno.EBADF, errno.EINTR):
+                raise
+
+    def _run_board(self) -> None:
+        """Wake on the link only: the IMU is read (non-blocking) when a cycle starts, so its
+        samples never cost a wake of their own; the supervision deadline is poll's timeout."""
         poll = select.poll()
-        tfd = timer.fileno()
-        poll.register(tfd, _POLLIN)
         link_fd = self.client.fileno()
         if link_fd is not None:
             poll.register(link_fd, _POLLIN)
-        imu_fd = self.imu.fileno() if self.imu is not None else None
-        if imu_fd is not None:
-            poll.register(imu_fd, _POLLIN)
-        # without a link fd (a transport that cannot be selected on) we look every 1 ms
-        wait_ms = -1 if link_fd is not None else 1
+        clock = self.clock
+        period, grace = self.period_ns, self.grace_ns
+        due = clock() + period + grace
+        stop = self._stop
+        while not stop.is_set():
+            left = due - clock()
+            if left > 0:
+                # ms resolution: a supervision deadline, not a schedule
+                wait = -(-left // 1_000_000) if link_fd is not None else 1
+                try:
+                    poll.poll(wait)
+                except InterruptedError:
+                    continue
+                if stop.is_set():
+                    return
+            pairs = self._read_link()
+            if pairs:
+                now = clock()
+                rx = self.client.pair.rx_ns
+                # our lateness: a pair we never answered, or one that waited over a period
+                late = pairs > 1 or now - rx > period
+                if pairs > 1:
+                    self.missed += pairs - 1
+                self._count_overrun(late, now)
+                self._read_imu()
+                self._cycle(now, now, new_pair=True, ref_ns=rx)
+                due = clock() + period + grace
+            elif clock() >= due:
+                # the supervision deadline passed without a pair: the cycle runs anyway
+                self.board_late += 1
+                self._read_imu()
+                now = clock()
+                self._cycle(now, now, new_pair=False, ref_ns=0)
+                due = now + period
+
+    def _run_host(self) -> None:
+        """A periodic timer at absolute deadlines; the link and the IMU are read when it fires
+        (the pair there is the reply to the previous command)."""
+        timer = self._timer
+        assert timer is not None
+        cfg = self.cfg
         now = self.clock()
-        if self.board_clocked:
-            timer.arm(now + self.period_ns + self.grace_ns, 0)
-        else:
-            self.scheduler = DeadlineScheduler(self.period_ns, now + self.period_ns,
-                                               cfg.loop.overrun_fault_count, self._on_overrun)
-            spin = cfg.loop.spin_us * 1000
-            timer.arm(now + self.period_ns - spin, self.period_ns)
-        self._ready.set()
-        imu_ready = link_ready = timer_ready = False
+        # its own fault rule stays off (a count it can never reach): the window rule judges
+        # both clockings alike
+        sched = self.scheduler = DeadlineScheduler(self.period_ns, now + self.period_ns, 10**9)
+        spin = cfg.loop.spin_us * 1000
+        timer.arm(now + self.period_ns - spin, self.period_ns)
+        fd = timer.fileno()
+        os.set_blocking(fd, True)
+        clock = self.clock
         while not self._stop.is_set():
             try:
-                events = poll.poll(wait_ms)
-            except InterruptedError:
+                n = int.from_bytes(os.read(fd, 8), "little")
+            except OSError as e:
+                if e.errno in (errno.EINTR, errno.EAGAIN):
+                    continue
+                return  # closed by stop()
+            if not n or self._stop.is_set():
                 continue
-            for fd, _ in events:
-                if fd == imu_fd:
-                    imu_ready = True
-                elif fd == link_fd:
-                    link_ready = True
-                elif fd == tfd:
-                    timer_ready = True
-            if self._stop.is_set():
-                return
-            # the IMU first: the cycle a pair starts should see the freshest sample
-            if imu_ready:
-                imu_ready = False
-                self._read_imu()
-            pairs = 0
-            if link_ready or link_fd is None:
-                link_ready = False
-                pairs = self._read_link()
-            if timer_ready:
-                timer_ready = False
-                try:
-                    expirations = int.from_bytes(os.read(tfd, 8), "little")
-                except BlockingIOError:
-                    expirations = 0
-                except OSError as e:
-                    if e.errno in (errno.EINTR, errno.EAGAIN):
-                        expirations = 0
-                    else:
-                        return  # closed by stop()
-            else:
-                expirations = 0
-            if self.board_clocked:
-                if pairs:
-                    self._board_cycle(pairs)
-                elif expirations:
-                    # the supervision deadline passed without a pair: the cycle runs anyway
-                    self.board_late += 1
-                    self._cycle(self.clock(), self.clock(), new_pair=False, ref_ns=0)
-                    timer.arm(self.clock() + self.period_ns, 0)
-            elif expirations:
-                self._host_cycle()
+            if spin:
+                due = sched.next_deadline_ns
+                t = clock()
+                if t < due <= t + spin:
+                    while clock() < due:
+                        pass
+            tick = sched.wake(clock())
+            if tick is None:
+                continue
+            self.missed = sched.missed
+            self._count_overrun(tick.overrun, tick.now_ns)
+            self._read_imu()
+            self._read_link()
+            pair = self.client.pair
+            self._cycle(tick.deadline_ns, tick.now_ns, new_pair=pair.seq != self._seen_pairs,
+                        ref_ns=tick.deadline_ns)
 
     def _read_link(self) -> int:
         if self.link_lost is not None:
@@ -317,64 +354,33 @@ class CycleLoop:
             if self.on_imu_lost is not None:
                 self.on_imu_lost(self.imu_lost)
 
-    def _board_cycle(self, pairs: int) -> None:
-        now = self.clock()
-        rx = self.client.pair.rx_ns
-        # our lateness: a pair we never answered, or one that waited over a period for us
-        late = pairs > 1 or now - rx > self.period_ns
-        if pairs > 1:
-            self.missed += pairs - 1
-        self._count_overrun(late, now)
-        self._cycle(now, now, new_pair=True, ref_ns=rx)
-        assert self._timer is not None
-        self._timer.arm(self.clock() + self.period_ns + self.grace_ns, 0)
-
-    def _host_cycle(self) -> None:
-        sched = self.scheduler
-        assert sched is not None
-        spin = self.cfg.loop.spin_us * 1000
-        if spin:
-            due = sched.next_deadline_ns
-            clock = self.clock
-            now = clock()
-            if now < due <= now + spin:
-                while clock() < due:
-                    pass
-        tick = sched.wake(self.clock())
-        if tick is None:
-            return
-        self.overruns, self.missed = sched.overruns, sched.missed
-        self.consecutive_overruns = sched.consecutive_overruns
-        self.max_consecutive_overruns = sched.max_consecutive_overruns
-        pair = self.client.pair
-        self._cycle(tick.deadline_ns, tick.now_ns, new_pair=pair.seq != self._seen_pairs,
-                    ref_ns=tick.deadline_ns)
-
     def _count_overrun(self, late: bool, now: int) -> None:
+        w = self._late_window
+        if w[0]:
+            self._late_in_window -= 1
+        w.append(late)
         if not late:
             self.consecutive_overruns = 0
             return
+        self._late_in_window += 1
         self.overruns += 1
         self.consecutive_overruns += 1
         if self.consecutive_overruns > self.max_consecutive_overruns:
             self.max_consecutive_overruns = self.consecutive_overruns
-        if self.consecutive_overruns >= self.cfg.loop.overrun_fault_count and \
-                not self._overrun_faulted:
-            self._on_overrun(self.consecutive_overruns)
-
-    def _on_overrun(self, consecutive: int) -> None:
-        self._overrun_faulted = True
-        self.inp.faults.append((FaultKind.OVERRUN, f"{consecutive} consecutive loop overruns "
-                                f"(limit loop.overrun_fault_count="
-                                f"{self.cfg.loop.overrun_fault_count})"))
+        n = self.cfg.loop.overrun_fault_count
+        if self._late_in_window >= n and not self._overrun_faulted:
+            self._overrun_faulted = True
+            self.inp.faults.append((FaultKind.OVERRUN, f"{self._late_in_window} loop overruns "
+                                    f"within the last {w.maxlen} cycles (limit "
+                                    f"loop.overrun_fault_count={n} within twice as many)"))
 
     def _cycle(self, now: int, wake: int, *, new_pair: bool, ref_ns: int) -> None:
         """One cycle: requests, the board's news, this cycle's inputs, the step, the command."""
+        inp = self.inp
+        inp.now_ns = now  # first: the requests applied now are recorded with this cycle's time
         if self.inbox:
             self._drain_inbox()
         st = self.stepper
-        inp = self.inp
-        inp.now_ns = now
         found = self.session.cycle(now)
         if found:
             inp.faults.extend(found)
@@ -428,4 +434,4 @@ class CycleLoop:
         if b is not None:
             b.add(ref_ns, wake, self.clock() - wake,
                   sent - pair.rx_ns if new_pair and pair.seq else -1)
-            b.maybe_sample_cpu(sent)
+            b.maybe_sample_cpu(sent, self.cycles)

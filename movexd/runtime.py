@@ -21,6 +21,7 @@ from typing import Any
 
 from firmware_protocol import codec
 from firmware_protocol.client import HandshakeError, RequestError, Stm32Client
+from firmware_protocol.transport.base import TransportError
 
 from . import __version__
 from .calibration import load_calibration
@@ -37,6 +38,7 @@ from .logging import configure as configure_logging
 from .logging import get_logger
 from .loop import apply_realtime, helper_fifo
 from .mcu import McuSession
+from .safeio import CONFIG_YAML, FileRefused, read_bounded
 from .safety import FaultKind, Mode
 from .safety import Refused as SafetyRefused
 from .sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
@@ -288,7 +290,7 @@ class Runtime:
 
         # telemetry (never fatal: control without a record is reported, not refused)
         if not args.no_telemetry:
-            self.telemetry = self._open_telemetry(specs, client)
+            self.telemetry = self._open_telemetry(specs, client, cal, imu_reader is not None)
 
         bench = None
         if args.bench_json is not None:
@@ -377,15 +379,26 @@ class Runtime:
                      else f"CAN {link.can.interface}:{link.can.channel}")
             raise StartupError(f"cannot open the link to the motor board ({where}): {e}") from e
 
-    def _open_telemetry(self, specs: dict[str, ControllerSpec], client: Stm32Client) -> Any:
+    def _open_telemetry(self, specs: dict[str, ControllerSpec], client: Stm32Client,
+                        cal: Any = None, imu: bool = True) -> Any:
         from .telemetry.writer import TelemetryWriter
 
         cfg = self.cfg
         ident = client.identity
+        config_yaml = None
+        if cfg.source is not None:  # the text itself: `movex-log replay` parses it again
+            try:
+                config_yaml = read_bounded(cfg.source, CONFIG_YAML.max_bytes).decode("utf-8")
+            except (OSError, FileRefused, UnicodeDecodeError):
+                config_yaml = None
         header = {"daemon_version": __version__,
                   "config": _plain(dataclasses.asdict(cfg)),
-                  "controllers": {k: {"path": str(v.path), "provenance": _plain(v.provenance)}
+                  "config_yaml": config_yaml,
+                  "controllers": {k: {"path": str(v.path), "provenance": _plain(v.provenance),
+                                      "terms": dict(v.coefficients)}
                                   for k, v in specs.items()},
+                  "calibration": None if cal is None else cal.to_json(),
+                  "imu": imu,
                   "protocol_version": list(codec.PROTOCOL_VERSION),
                   "schema_crc32": codec.SCHEMA_CRC32,
                   "firmware": None if ident is None else {
@@ -599,6 +612,10 @@ class Runtime:
         while (d.safety.armed or d.mcu_armed) and time.monotonic() - t0 < 0.6:
             await asyncio.sleep(0.005)
         fade_s = time.monotonic() - t0
+        # one more cycle, so that the record ends with the board disarmed too
+        ticks = d.ticks
+        while d.ticks == ticks and time.monotonic() - t0 < 0.7:
+            await asyncio.sleep(0.002)
         if self.server is not None:
             await self.server.close()
         self._teardown()
@@ -629,8 +646,8 @@ class Runtime:
             try:
                 if c.handshake_ok:
                     c.request(codec.Op.DISARM, timeout_s=0.3)
-            except (RequestError, OSError):
-                pass
+            except (RequestError, OSError, TransportError):
+                pass  # the board's command timeout has zeroed the torque anyway
             c.close()
             self.client = None
         if self.imu_session is not None:

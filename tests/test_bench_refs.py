@@ -68,7 +68,8 @@ def test_merge_keeps_layout_and_replaces_by_name(tmp_path):
     assert [r["name"] for r in doc["runs"]] == ["cyclictest-500", "osl-500", "tick-500"]
     assert doc["machine"] == {"kernel": "k"}
     assert doc["ratios"]["tick-500"] == {"lateness_p99_over_cyclictest": 1.1,
-                                         "osl_period_error_p99_over_ours": 90.0}
+                                         "osl_period_error_p99_over_ours": 90.0,
+                                         "max_gap_over_cyclictest_max": None}
     assert json.loads(out.read_text()) == doc
 
 

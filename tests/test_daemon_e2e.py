@@ -420,7 +420,7 @@ def peak_between(col, idx):
 # ------------------------------------------------------------------------------ overruns
 
 
-def test_consecutive_overruns_trip_the_overrun_fault(clean):
+def test_overruns_up_to_the_limit_trip_the_overrun_fault(clean):
     d = clean
     n_fault = d.config["loop"]["overrun_fault_count"]
     for attempt in range(3):
@@ -441,7 +441,8 @@ def test_consecutive_overruns_trip_the_overrun_fault(clean):
     d.call("sim_inject", kind=f"stall=6:{n_fault + 3}")
     st = d.wait_for(lambda s: s["faults"]["active"] is not None, 2.0, what="the overrun fault")
     f = st["faults"]["active"]
-    assert f["kind"] == "overrun" and f"{n_fault} consecutive" in f["detail"], f
+    assert f["kind"] == "overrun" and \
+        f"{n_fault} loop overruns within the last {2 * n_fault} cycles" in f["detail"], f
     col = d.telemetry()
     idx = rows_between(col, t_inj)
     faulted = idx[(col["flags"][idx] & FLAG_FAULT) != 0]

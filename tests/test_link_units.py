@@ -202,3 +202,31 @@ def test_cli_serves_an_existing_serial_port():
         proc.terminate()
         assert proc.wait(5) == 0
         os.close(slave)
+
+
+def test_a_garbled_adapter_line_is_a_bad_frame_not_a_closed_link():
+    """python-can's slcan parser raises ValueError on a line cut short (an adapter whose buffer
+    overflowed while the daemon was stopped): counted, skipped, and reading goes on."""
+    import can
+
+    from firmware_protocol.transport.can import CanTransport
+
+    good = can.Message(arbitration_id=0x041, data=bytes(8), is_extended_id=False)
+    script = [ValueError("non-hexadecimal number found in fromhex()"), good, None]
+
+    class Bus:
+        channel_info = "fake"
+
+        def recv(self, timeout=None):
+            item = script.pop(0)
+            if isinstance(item, Exception):
+                raise item
+            return item
+
+        def shutdown(self):
+            pass
+
+    t = CanTransport(Bus())
+    got = []
+    assert t.read_available(lambda cid, buf, off, n, rx: got.append(cid)) == 1
+    assert got == [0x041] and t.stats["bad_frames"] == 1

@@ -228,6 +228,10 @@ class Stm32SimRunner:
         return now
 
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        many = getattr(self.transport, "send_many", None)
+        if many is not None and len(frames) > 1:
+            many(frames)  # one write, as a board's DMA would send them back to back
+            return
         for can_id, data in frames:
             self.transport.send(can_id, data)
 

@@ -170,12 +170,21 @@ class CanTransport:
         return 1
 
     def _recv(self, timeout_s: float | None) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout_s)
-        except (can.CanError, OSError, ValueError, TypeError) as e:
-            if self._closed:
-                raise TransportClosed(f"{self.name}: closed") from e
-            raise TransportClosed(f"{self.name}: receive failed: {e}") from e
+        while True:
+            try:
+                return self.bus.recv(timeout_s)
+            except (ValueError, TypeError) as e:
+                if self._closed:
+                    raise TransportClosed(f"{self.name}: closed") from e
+                # a garbled line from a serial adapter (python-can's slcan parser raises on
+                # one, e.g. after its buffer overflowed): a bad frame, not a closed link;
+                # the line is consumed, so read on
+                self._stats["bad_frames"] += 1
+                timeout_s = 0.0
+            except (can.CanError, OSError) as e:
+                if self._closed:
+                    raise TransportClosed(f"{self.name}: closed") from e
+                raise TransportClosed(f"{self.name}: receive failed: {e}") from e
 
     def read_available(self, sink: FrameSink) -> int:
         """Non-blocking: hand every frame waiting to ``sink(can_id, data, 0, dlc, rx_ns)``;

@@ -21,6 +21,7 @@ import threading
 import time
 import tty
 from collections import deque
+from collections.abc import Iterable
 from typing import Any
 
 from .. import framing
@@ -72,11 +73,20 @@ class UartTransport(FdReceiver):
         return cls(ser.fileno(), name=f"uart:{port}@{baudrate}", owner=ser, **kw)
 
     def send(self, can_id: int, data: bytes) -> None:
+        self.send_many(((can_id, data),))
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Frames in one write (a board sending the two halves of a pair back to back: the
+        reader then finds both in one read)."""
         if self._closed:
             raise TransportClosed(f"{self.name}: closed")
         with self._lock:
-            frame = framing.encode_frame(self._seq, can_id, data)
-            self._seq = (self._seq + 1) & 0xFF
+            parts = []
+            for can_id, data in frames:
+                parts.append(framing.encode_frame(self._seq, can_id, data))
+                self._seq = (self._seq + 1) & 0xFF
+            frame = parts[0] if len(parts) == 1 else b"".join(parts)
+            count = len(parts)
             view = memoryview(frame)
             while view:
                 try:
@@ -86,11 +96,11 @@ class UartTransport(FdReceiver):
                     # written: wait a little to finish it (else the peer resyncs, losing it).
                     if len(view) == len(frame) or not select.select(
                             [], [self.fd], [], self._send_timeout)[1]:
-                        self._stats["tx_dropped"] += 1
+                        self._stats["tx_dropped"] += count
                         return
                 except OSError as e:
                     raise TransportClosed(f"{self.name}: write failed: {e}") from e
-        self._stats["frames_tx"] += 1
+        self._stats["frames_tx"] += count
 
     def read_available(self, sink: framing.FrameSink) -> int:
         """Non-blocking: read what the fd holds and hand every complete frame to

@@ -25,6 +25,7 @@ from movexd.telemetry.record import (
     REC_CLOCK,
     REC_EVENT,
     REC_FAULT,
+    REC_INPUT,
     REC_SYNC,
 )
 from movexd.telemetry.timebase import ClockPairs, pairs_from_items
@@ -69,6 +70,7 @@ class TelemetryLog:
     events: list[dict[str, Any]] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)
     sync_edges: list[dict[str, Any]] = field(default_factory=list)
+    inputs: list[dict[str, Any]] = field(default_factory=list)  # what the cycle applied
     truncated_bytes: int = 0
     errors: list[str] = field(default_factory=list)
     _cols: dict[str, Any] | None = field(default=None, repr=False)
@@ -131,7 +133,7 @@ def read_logs(paths: Sequence[str | os.PathLike[str]]) -> TelemetryLog:
     """Read one or more files (e.g. a rotated series, in order) into one log."""
     log = TelemetryLog(paths=[os.fspath(p) for p in paths], header=None, fields=FIELDS)
     sinks = {REC_CLOCK: log.clocks, REC_EVENT: log.events, REC_FAULT: log.faults,
-             REC_SYNC: log.sync_edges, "end": log.ends}
+             REC_SYNC: log.sync_edges, REC_INPUT: log.inputs, "end": log.ends}
     union: list[str] | None = None
     for path in log.paths:
         state: dict[str, Any] = {}

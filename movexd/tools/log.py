@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -190,6 +191,19 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("files", nargs="+", metavar="FILE")
     ev.add_argument("--json", action="store_true",
                     help="one JSON object per line (utc_ns, uid, op, args, result, ...)")
+    rp = sub.add_parser("replay", help="run the daemon's step again over a recorded session "
+                                       "and report every tick where it decides differently")
+    rp.add_argument("files", nargs="+", metavar="FILE",
+                    help="every file of the session, in order (a replay starts at the start)")
+    rp.add_argument("--config", metavar="YAML", help="a daemon configuration to replay with "
+                    "(default: the one that recorded it)")
+    rp.add_argument("--controller", action="append", metavar="FILE",
+                    help="a controller file to replay with, in place of the recorded one of "
+                         "its mode (may be given twice)")
+    rp.add_argument("--tolerance-nm", type=float, default=1e-3, metavar="NM",
+                    help="torque difference that counts (default 0.001 N·m: the file keeps "
+                         "32-bit floats)")
+    rp.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     pl = sub.add_parser("plot", help="plot angles, torques, mode and LOA, and torque over the "
                                      "gait cycle per mode and LOA")
     pl.add_argument("files", nargs="+", metavar="FILE")
@@ -224,6 +238,30 @@ def _export(log: TelemetryLog, args: argparse.Namespace) -> int:
         else:
             n = export_csv(log, path) if fmt == "csv" else export_parquet(log, path)
             print(f"{n} records -> {path}")
+    return 0
+
+
+def _replay(log: TelemetryLog, args: argparse.Namespace) -> int:
+    from movexd.config import ConfigError, load_config
+    from movexd.controller import ControllerFileError
+    from movexd.tools import replay as rp
+
+    if not (math.isfinite(args.tolerance_nm) and args.tolerance_nm >= 0):
+        print(f"movex-log: --tolerance-nm {args.tolerance_nm}: allowed a number >= 0",
+              file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config, check_files=False) if args.config else None
+        base = rp.recorded_controllers(log) if not args.controller or \
+            len(args.controller) < 2 else {}
+        specs = rp.controllers_from_args(args.controller, base) if args.controller else None
+        res = rp.replay(log, config=cfg, controllers=specs, tolerance_nm=args.tolerance_nm)
+    except (rp.ReplayError, ConfigError, ControllerFileError) as e:
+        print(f"movex-log replay: {e}", file=sys.stderr)
+        return 2
+    print(rp.render(res))
+    if args.json:
+        rp.write_json(res, args.json)
     return 0
 
 
@@ -282,6 +320,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(json.dumps(r, default=str) if args.json else _event_line(r))
         elif args.command == "plot":
             return _plot(log, args)
+        elif args.command == "replay":
+            return _replay(log, args)
     except SystemExit as exc:
         if isinstance(exc.code, str):
             print(exc.code, file=sys.stderr)

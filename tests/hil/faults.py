@@ -364,8 +364,8 @@ def overruns(link: str, tmp: Path) -> CaseResult:
               "the faulted tick is not the overrun that reached the count")
         _latched_then_clear(rig, None, "phi", "overrun")
         return CaseResult("", link, True, "overrun", r["ticks"], r["ms"],
-                          note=f"{n} consecutive overruns after {bursts} stop/continue bursts; "
-                               "zero on the tick that counted the last one")
+                          note=f"{n} overruns within {2 * n} cycles after {bursts} stop/continue "
+                               "bursts; zero on the cycle that counted the last one")
 
 
 def disk_full(link: str, tmp: Path) -> CaseResult:
@@ -444,10 +444,22 @@ HOSTILE_CONFIGS: dict[str, tuple[str, str]] = {
     "nul-in-path": ('control:\n  socket: "/tmp/a\\0b"\n', "control.socket"),
 }
 
+def _first_term(text: str) -> re.Match[str]:
+    """The first coefficient line under ``terms:`` of a controller file (whatever the fit)."""
+    m = re.search(r"^terms:\n  (\w+): (\S+)$", text, re.M)
+    assert m is not None, "no terms in the shipped controller file"
+    return m
+
+
+def _with_first_term(text: str, value: str) -> str:
+    m = _first_term(text)
+    return text[: m.start(2)] + value + text[m.end(2):]
+
+
 HOSTILE_CONTROLLERS: dict[str, Callable[[str], str]] = {
-    "truncated": lambda text: text[: text.index("c_sindiff:") + 5],
-    "nan-coefficient": lambda text: text.replace("c_mix: -0.0467", "c_mix: .nan #", 1),
-    "huge-coefficient": lambda text: text.replace("c_mix: -0.0467", "c_mix: 1.0e300 #", 1),
+    "truncated": lambda text: text[: _first_term(text).start(2) + 2],
+    "nan-coefficient": lambda text: _with_first_term(text, ".nan"),
+    "huge-coefficient": lambda text: _with_first_term(text, "1.0e300"),
     "wrong-mode": lambda text: text.replace("mode: phi", "mode: wop", 1),
     "garbage": lambda text: "\x00\xff" * 500,
     # F5: an alias bomb in provenance (the daemon used to expand it into its telemetry header)
@@ -841,6 +853,8 @@ _NOT_APPLICABLE = {
                       "die and stop with it",
     "daemon-sigstop": "the simulators run inside the daemon's process (movexd --sim): they "
                       "die and stop with it",
+    "overruns": "the simulators run inside the daemon's process (movexd --sim): stopped with "
+                "it, the board's timer slips with the daemon and its command timeout fires",
 }
 
 
@@ -890,7 +904,8 @@ KINDS: dict[str, tuple[Callable[[str, Path], CaseResult], set[str] | None, str]]
                          "protocol version mismatch"),
     "daemon-sigkill": (daemon_sigkill, SEPARATE_PROCESS, "daemon SIGKILL"),
     "daemon-sigstop": (daemon_sigstop, SEPARATE_PROCESS, "daemon SIGSTOP (watchdog)"),
-    "overruns": (overruns, None, "consecutive loop overruns (SIGSTOP/SIGCONT bursts)"),
+    "overruns": (overruns, SEPARATE_PROCESS,
+                 "loop overruns (SIGSTOP/SIGCONT bursts): late cycles within twice as many"),
     "disk-full": (disk_full, None, "telemetry disk full"),
     "hostile-files": (hostile_files, None, "corrupted or hostile config/controller files"),
     "socket-abuse": (socket_abuse, None, "control-socket abuse and flood"),

@@ -82,9 +82,30 @@ def _start_sim(args: list[str]) -> tuple[subprocess.Popen, str]:
     return p, p.stdout.readline().strip()
 
 
+BOARD_DRIFT_PPM = 100.0  # the simulated board's clock runs this much fast against the host's
+WARMUP_S = 2.0  # arming, the cross-fade into PHI and the LOA ramp: not the steady part
+
+
+def _sim_command(p: subprocess.Popen, line: str) -> dict:
+    assert p.stdin is not None and p.stdout is not None
+    p.stdin.write(line + "\n")
+    p.stdin.flush()
+    return json.loads(p.stdout.readline())
+
+
+def _steady_cpu(samples: list, t0: int, t1: int) -> tuple[dict, dict]:
+    """From the daemon's per-second CPU samples (t, process cpu ns, cycles, {thread: ns}): the
+    first and last inside [t0, t1]."""
+    inside = [x for x in samples if t0 <= x[0] <= t1]
+    if len(inside) < 2:
+        raise ValueError("fewer than two CPU samples in the steady part")
+    return inside[0], inside[-1]
+
+
 def run_movexd(run: str, rate: float, seconds: float) -> dict:
     """The whole daemon in PHI at the sim config's LOA, telemetry on, as deployed: the simulated
-    STM32 on a UART pty and the simulated IMU on another, each in its own process, one gait."""
+    STM32 on a UART pty, streaming on its own clock (+100 ppm against the host), and the
+    simulated IMU on another pty, each in its own process, one gait."""
     import tempfile
 
     import yaml
@@ -96,18 +117,19 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
 
     base = yaml.safe_load((REPO / "config" / "sim.yaml").read_text())
     base["loop"]["rate_hz"] = int(rate)
-    if os.environ.get("MOVEX_BENCH_SPIN_US"):
-        base["loop"]["spin_us"] = int(os.environ["MOVEX_BENCH_SPIN_US"])
+    base["loop"]["spin_us"] = int(os.environ.get("MOVEX_BENCH_SPIN_US", "0"))
     t0_ns = time.monotonic_ns()
     mcu, mcu_port = _start_sim(["stm32", "--uart", "pty", "--gait-t0-ns", str(t0_ns),
-                                "--cmd-timeout-ms", "50"])
+                                "--cmd-timeout-ms", "50",
+                                "--clock-drift-ppm", f"{BOARD_DRIFT_PPM:g}"])
     imu, imu_port = _start_sim(["imu", "--baud", str(base["imu"]["baud"]),
                                 "--epoch-ns", str(t0_ns)])
+    board: dict = {}
     try:
         with tempfile.TemporaryDirectory(prefix="movexd-bench-") as tmp:
             t = Path(tmp)
             base["link"] = {"kind": "uart", "uart": {"port": mcu_port, "baud": 1000000},
-                            "command_timeout_ms": 50}
+                            "command_timeout_ms": 50, "clock": "board"}
             base["imu"]["port"] = imu_port
             base["controllers"] = {k: str(REPO / "config" / "controllers" / f"{k}.yaml")
                                    for k in ("wop", "phi")}
@@ -118,7 +140,7 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
             cfg.write_text(yaml.safe_dump(base))
             out = t / "bench.json"
             cmd = [sys.executable, "-m", "movexd.cli", "--config", str(cfg), "--duration",
-                   f"{seconds + 3:g}", "--bench-json", str(out),
+                   f"{seconds + WARMUP_S + 1:g}", "--bench-json", str(out),
                    *os.environ.get("MOVEX_BENCH_DAEMON_ARGS", "").split()]
             t_start = time.monotonic()
             p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -134,6 +156,12 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
                 p.kill()
                 return {"name": run, "rate_hz": rate, "seconds": seconds,
                         "error": f"could not enter PHI: {e}"}
+            time.sleep(WARMUP_S)
+            steady0 = time.monotonic_ns()
+            _sim_command(mcu, "stats reset")  # the board's figures over the steady part only
+            time.sleep(seconds)
+            board = _sim_command(mcu, "stats")
+            steady1 = time.monotonic_ns()
             log, _ = p.communicate(timeout=seconds + 60)
             if p.returncode != 0 or not out.exists():
                 tail = (log.strip().splitlines() or ["?"])[-1]
@@ -143,32 +171,49 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
         for q in (mcu, imu):
             q.terminate()
             q.wait(5)
-    ready_ms = None
     faults = None
     for line in log.splitlines():
-        if "event=ready" in line and "startup_ms=" in line:
-            ready_ms = float(line.split("startup_ms=")[1].split()[0])
         if "event=stopped" in line and "faults=" in line:
             faults = line.split("faults=")[1].split("]")[0] + "]"
-    # the steady part: skip the first 2 s (arming, cross-fade into PHI)
     period = d["period_ns"]
-    skip = int(2e9 / period)
-    wake, dl = d["wake_ns"][skip:], d["deadline_ns"][skip:]
-    cost = [c / 1e3 for c in d["cost_ns"][skip:]]
-    lat = [x / 1e3 for x in d["latency_ns"][skip:] if x >= 0]
+    keep = [i for i, w in enumerate(d["wake_ns"]) if steady0 <= w <= steady1]
+    wake = [d["wake_ns"][i] for i in keep]
+    ref = [d["ref_ns"][i] for i in keep]
+    cost = [d["cost_ns"][i] / 1e3 for i in keep]
+    lat = [d["latency_ns"][i] / 1e3 for i in keep if d["latency_ns"][i] >= 0]
     periods = [wake[i] - wake[i - 1] for i in range(1, len(wake))]
     span = (wake[-1] - wake[0]) / 1e9
+    a, b = _steady_cpu(d["process_cpu"], steady0, steady1)
+    cycles = b[2] - a[2]
+    dt_s = (b[0] - a[0]) / 1e9
+    threads = {name: round(100.0 * (b[3].get(name, 0) - a[3].get(name, 0)) / 1e9 / dt_s, 2)
+               for name in b[3]}
+    board_rate = board.get("samples", 0) / board["window_s"] if board.get("window_s") else None
+    answered = [w for w, x in zip(wake, ref, strict=True) if x]  # cycles that answered a pair
+    achieved = (len(answered) - 1) / ((answered[-1] - answered[0]) / 1e9)
     return {
-        "name": run, "rate_hz": rate, "seconds": round(span, 2),
-        "achieved_hz": round((len(wake) - 1) / span, 2),
+        "name": run, "rate_hz": rate, "seconds": round(span, 2), "clock": d.get("clock"),
+        "achieved_hz": round(achieved, 2),
+        "board_hz": None if board_rate is None else round(board_rate, 3),
+        "rate_error_percent": None if not board_rate else
+        round(100.0 * (achieved - board_rate) / board_rate, 3),
         "late_periods": sum(1 for x in periods if x > 1.5 * period),
         "period_error_us": summary([abs(x - period) / 1e3 for x in periods]),
-        "lateness_us": summary([(w - x) / 1e3 for w, x in zip(wake, dl, strict=True)]),
+        # board-clocked: from the pair's last byte to the cycle's start (our own lateness);
+        # cycles the supervision deadline started (no pair: ref 0) have none
+        "lateness_us": summary([(w - x) / 1e3 for w, x in zip(wake, ref, strict=True) if x]),
+        "supervision_cycles": sum(1 for x in ref if not x),
         "tick_cost_us": summary(cost, ("p50", "p99")),
         "latency_us": summary(lat, ("p50", "p99")),
+        "cpu_us_per_cycle": round((b[1] - a[1]) / 1e3 / max(1, cycles), 1),
+        "threads": threads,
+        "board_latency_us": {k: board.get("board_latency_us", {}).get(k) for k in ("p50", "p99")},
+        "cycles_without_command": board.get("cycles_without_command"),
+        "board_samples": board.get("samples"),
+        "max_gap_ms": board.get("max_gap_ms"),
         "cpu_percent": round(100.0 * d["cpu_s"] / d["seconds"], 2),
         "rss_mb": round(d["rss_mb"], 1),
-        "ready_ms": ready_ms, "faults": faults, "samples": len(wake),
+        "ready_ms": d.get("ready_ms"), "faults": faults, "samples": len(wake),
     }
 
 
@@ -202,9 +247,14 @@ def ratios(runs: list[dict]) -> dict:
         rate = split_name(ours)[1]
         lat, cyc = get(ours, "lateness_us"), get(f"cyclictest-{rate:g}", "lateness_us")
         pe, osl = get(ours, "period_error_us"), get(f"osl-{rate:g}", "period_error_us")
+        gap = by[ours].get("max_gap_ms")
+        cmax = get(f"cyclictest-{rate:g}", "lateness_us", "max")
         out[ours] = {
             "lateness_p99_over_cyclictest": round(lat / cyc, 2) if lat and cyc else None,
             "osl_period_error_p99_over_ours": round(osl / pe, 1) if pe and osl else None,
+            # the largest gap between commands at the board against the largest wake-up
+            # lateness of C in the same run (floor: at most 2x)
+            "max_gap_over_cyclictest_max": round(gap * 1e3 / cmax, 2) if gap and cmax else None,
         }
     return out
 
@@ -229,6 +279,23 @@ def table(runs: list[dict]) -> str:
         lp = "-" if r.get("late_periods") is None else str(r["late_periods"])
         lines.append(f"{r['name']:<18}{r['achieved_hz']:>8.1f}{lp:>10}  {pe:<28}{la:<28}"
                      f"{r['cpu_percent']:>6.1f}{r['rss_mb']:>8.1f}")
+    pipe = [r for r in runs if "error" not in r and r.get("cpu_us_per_cycle") is not None]
+    if pipe:
+        head2 = (f"{'run':<18}{'CPU us/cycle':>13}{'tick cost p50/p99':>19}"
+                 f"{'latency p50/p99':>17}{'board lat p50/p99':>19}{'no-cmd':>8}"
+                 f"{'max gap ms':>11}{'rate err %':>11}  threads (% of a core)")
+        lines += ["", head2, "-" * len(head2)]
+        for r in pipe:
+            tc, la, bl = r["tick_cost_us"], r["latency_us"], r["board_latency_us"]
+            th = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r.get("threads", {}).items(),
+                                                           key=lambda kv: -kv[1]))
+            lines.append(f"{r['name']:<18}{r['cpu_us_per_cycle']:>13.1f}"
+                         f"{_fmt(tc, 'p50') + '/' + _fmt(tc, 'p99'):>19}"
+                         f"{_fmt(la, 'p50') + '/' + _fmt(la, 'p99'):>17}"
+                         f"{_fmt(bl, 'p50') + '/' + _fmt(bl, 'p99'):>19}"
+                         f"{r.get('cycles_without_command', '-')!s:>8}"
+                         f"{r.get('max_gap_ms') or 0:>11.2f}"
+                         f"{r.get('rate_error_percent') or 0:>11.3f}  {th}")
     return "\n".join(lines)
 
 
@@ -274,7 +341,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table(doc["runs"]))
     for name, rt in doc["ratios"].items():
         print(f"{name}: lateness p99 / cyclictest p99 = {rt['lateness_p99_over_cyclictest']}; "
-              f"osl period error p99 / ours = {rt['osl_period_error_p99_over_ours']}")
+              f"osl period error p99 / ours = {rt['osl_period_error_p99_over_ours']}; "
+              f"max command gap / cyclictest max = {rt['max_gap_over_cyclictest_max']}")
     print(f"wrote {a.out}")
     return 0 if all("error" not in r for r in runs) else 1
 
