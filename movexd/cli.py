@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print a status line every S seconds (default 1 with --sim, else off)")
     p.add_argument("--sim-mode", choices=MODES, default="off",
                    help="with --sim: arm and enter this mode once up (the demo uses phi)")
+    p.add_argument("--sim-drift-ppm", type=float, default=0.0, metavar="PPM",
+                   help="with --sim: the simulated board's clock runs this much fast (negative:"
+                        " slow) against the host's, -1000..1000 (default 0)")
     p.add_argument("--sim-still", action="store_true",
                    help="with --sim: the simulated subject stands still and upright (for "
                         "`movexctl calibrate`); default: walking")
@@ -111,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         return check_config_main(a.path, root=a.root)
     args = build_parser().parse_args(argv)
     mark_uncaught_errors()
+    if not (math.isfinite(args.sim_drift_ppm) and -1000 <= args.sim_drift_ppm <= 1000):
+        print_error(f"movexd: --sim-drift-ppm {args.sim_drift_ppm}: allowed -1000 to 1000")
+        return EXIT_CONFIG
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         print_error(f"movexd: --duration must be a positive number of seconds, got "
                     f"{args.duration}")

@@ -252,7 +252,9 @@ class Daemon:
     async def reload(self, specs: dict[str, ControllerSpec]) -> dict[str, Any]:
         """Swap in new (already validated) controllers at a cycle boundary, cross-faded."""
         await self.request("reload", {"controllers": specs},
-                           record={"wop": str(specs["wop"].path), "phi": str(specs["phi"].path)})
+                           record={m: {"path": str(specs[m].path),
+                                       "terms": dict(specs[m].coefficients)}
+                                   for m in ("wop", "phi")})
         return {"wop": str(specs["wop"].path), "phi": str(specs["phi"].path),
                 "crossfade_s": self.cfg.ramps.mode_crossfade_s}
 

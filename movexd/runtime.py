@@ -240,9 +240,10 @@ class Runtime:
         if args.sim:
             transport = self._start_sim(gait_t0)
         else:
-            if args.sim_inject or args.sim_mode != "off" or args.sim_still:
-                raise StartupError("--sim-inject, --sim-mode and --sim-still need --sim",
-                                   exit_code=2)
+            if args.sim_inject or args.sim_mode != "off" or args.sim_still or \
+                    args.sim_drift_ppm:
+                raise StartupError("--sim-inject, --sim-mode, --sim-still and --sim-drift-ppm "
+                                   "need --sim", exit_code=2)
             transport = self._open_link()
         # no reader thread: until the cycle thread takes the link over, the handshake reads
         # it itself; from then on the cycle thread reads, decodes and answers
@@ -342,7 +343,8 @@ class Runtime:
                     raise StartupError(f"--sim-inject: {e}", exit_code=2) from None
         gait = StillStance() if args.sim_still else FourierGait()
         channel = cfg.link.can.channel
-        model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=gait, trajectory_t0_ns=gait_t0)
+        model = Stm32Model(now_ns=time.monotonic_ns(), trajectory=gait, trajectory_t0_ns=gait_t0,
+                           clock_drift_ppm=args.sim_drift_ppm)
         runner = Stm32SimRunner(CanTransport(interface="virtual", channel=channel), model,
                                 injections=stm32_inj).start()
         imu = imu_port = None
@@ -759,6 +761,22 @@ class Runtime:
                         if r["cleared"] else "no fault to clear"}
             if op == "faults":
                 return d.faults()
+            if op == "reload":
+                # the files the configuration names, read and judged as at start; nothing
+                # changes unless both are valid
+                loop = asyncio.get_running_loop()
+                try:
+                    specs = await loop.run_in_executor(None, _load_controllers, self.cfg)
+                except StartupError as e:
+                    raise ControlRefused(f"reload refused, the controllers in use stay: {e}"
+                                         ) from None
+                r = await d.reload(specs)
+                if self.telemetry is not None:
+                    self.telemetry.event("controllers", args={
+                        k: {"path": str(v.path), "terms": dict(v.coefficients)}
+                        for k, v in specs.items()}, message="controller files reloaded")
+                return {**r, "message": f"reloaded {r['wop']} and {r['phi']}: cross-fading "
+                                        f"over {shown(r['crossfade_s'], 's')}"}
             if op == "calibrate":
                 r = await d.calibrate()
                 n = r["samples"]

@@ -208,10 +208,10 @@ def _apply_input(st: Stepper, inp: StepInputs, item: dict[str, Any], res: Replay
         args = {"calibration": Calibration.from_json(args, st.cal.mounting)}
     elif op == "reload":
         try:
-            args = {"controllers": {m: load_controller(Path(args[m])) for m in ("wop", "phi")}}
+            args = {"controllers": {m: _reloaded(m, args[m]) for m in ("wop", "phi")}}
         except Exception as e:  # noqa: BLE001 - reported, the replay goes on without it
-            res.notes.append(f"reload at {item['time_ns']}: controller files not readable "
-                             f"here ({e}); kept the ones in use")
+            res.notes.append(f"reload at {item['time_ns']}: the controllers cannot be rebuilt "
+                             f"({e}); kept the ones in use")
             return
     res.requests += 1
     try:
@@ -222,6 +222,14 @@ def _apply_input(st: Stepper, inp: StepInputs, item: dict[str, Any], res: Replay
         return
     if not item.get("ok", True):
         res.notes.append(f"{op} at {item['time_ns']} was refused live, accepted here")
+
+
+def _reloaded(mode: str, rec: Any) -> ControllerSpec:
+    """A reloaded controller from its input record: the coefficients it held (or its file)."""
+    if isinstance(rec, dict) and isinstance(rec.get("terms"), dict):
+        return ControllerSpec(mode, {str(k): float(v) for k, v in rec["terms"].items()}, {},
+                              rec.get("path"))
+    return load_controller(Path(str(rec)))
 
 
 def render(res: ReplayResult) -> str:
