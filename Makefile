@@ -21,8 +21,9 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m movexd.cli --sim --duration 30 --sim-mode phi
 
-# Timing of the whole pipeline and of the references (opensourceleg, asyncio.sleep, cyclictest);
-# prints a table and writes bench/results.json. Takes ~2 min.
+# Timing of the whole pipeline, alone and with movex-live or an LSL inlet attached, and of the
+# references (opensourceleg, asyncio.sleep, cyclictest); prints a table and writes
+# bench/results.json; then the telemetry writer's and LSL outlet's own costs. Takes ~4 min.
 BENCH_S ?= 20
 bench: $(STAMP)
 	@command -v cyclictest >/dev/null || { echo "installing rt-tests for cyclictest"; \
@@ -32,6 +33,7 @@ bench: $(STAMP)
 	@test -x .venv/osl/bin/python || $(PY) tools/bench/run.py --setup-osl || \
 	  echo "opensourceleg could not be installed: its row will say so"
 	$(PY) tools/bench/run.py --seconds $(BENCH_S)
+	$(PY) bench/telemetry_bench.py 9
 
 # Decode cost per UART/CAN frame and per IMU packet, before (merge base with main) and after
 # (this tree), timed and counted by callgrind (bench/decode_bench.py; ~5 min).

@@ -10,8 +10,8 @@ Foxglove, "Open connection", ``ws://HOST:PORT``, and load docs/foxglove/movexd-l
 
 The daemon's side of this is what any ``movexctl monitor`` costs: one socket request per
 ``1/rate`` s, answered on its asyncio thread (the daemon caps such requests at 20 a second in
-all); bench/live_bench.py measures it. Operator events are not on the socket: they reach
-Foxglove through the recording (``movex-log export --format mcap``).
+all); `make bench` measures it (the movexd-live run). Operator events are not on the
+socket: they reach Foxglove through the recording (``movex-log export --format mcap``).
 """
 
 from __future__ import annotations

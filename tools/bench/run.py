@@ -27,7 +27,22 @@ REPO = HERE.parents[1]
 REFS = HERE / "refs.py"
 OSL_VENV = REPO / ".venv" / "osl"
 
-DEFAULT_RUNS = ("movexd-500", "movexd-1000", "osl-500", "asyncio-500", "cyclictest-500")
+DEFAULT_RUNS = ("movexd-500", "movexd-live-500", "movexd-lsl-500", "movexd-1000", "osl-500",
+                "asyncio-500", "cyclictest-500")
+# What a consumer costs the daemon: movex-live attached at this many requests a second, or the
+# LSL outlet on with an inlet pulling in another process (as LabRecorder does).
+LIVE_RATE_HZ = 10.0
+LSL_INLET = """
+import sys, pylsl
+s = pylsl.resolve_byprop("name", sys.argv[1], timeout=10)
+if not s:
+    sys.exit("no LSL stream named " + sys.argv[1])
+i = pylsl.StreamInlet(s[0])
+n = 0
+while True:
+    d, _ = i.pull_chunk(timeout=0.5)
+    n += len(d)
+"""
 
 
 def split_name(run: str) -> tuple[str, float]:
@@ -102,10 +117,11 @@ def _steady_cpu(samples: list, t0: int, t1: int) -> tuple[dict, dict]:
     return inside[0], inside[-1]
 
 
-def run_movexd(run: str, rate: float, seconds: float) -> dict:
+def run_movexd(run: str, rate: float, seconds: float, consumer: str | None = None) -> dict:
     """The whole daemon in PHI at the sim config's LOA, telemetry on, as deployed: the simulated
     STM32 on a UART pty, streaming on its own clock (+100 ppm against the host), and the
-    simulated IMU on another pty, each in its own process, one gait."""
+    simulated IMU on another pty, each in its own process, one gait. ``consumer`` "live"
+    attaches movex-live; "lsl" turns the LSL outlet on and pulls it from another process."""
     import tempfile
 
     import yaml
@@ -125,6 +141,7 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
     imu, imu_port = _start_sim(["imu", "--baud", str(base["imu"]["baud"]),
                                 "--epoch-ns", str(t0_ns)])
     board: dict = {}
+    others: list[subprocess.Popen] = []
     try:
         with tempfile.TemporaryDirectory(prefix="movexd-bench-") as tmp:
             t = Path(tmp)
@@ -136,6 +153,9 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
             base["control"]["socket"] = str(t / "control.sock")
             base["telemetry"]["dir"] = str(t / "telemetry")
             base["calibration"] = {"file": str(t / "calibration.json")}
+            stream = f"movexd-bench-{os.getpid()}"
+            if consumer == "lsl":
+                base["lsl"] = {"enabled": True, "stream_name": stream}
             cfg = t / "movexd.yaml"
             cfg.write_text(yaml.safe_dump(base))
             out = t / "bench.json"
@@ -156,19 +176,34 @@ def run_movexd(run: str, rate: float, seconds: float) -> dict:
                 p.kill()
                 return {"name": run, "rate_hz": rate, "seconds": seconds,
                         "error": f"could not enter PHI: {e}"}
+            if consumer == "live":
+                others.append(subprocess.Popen(
+                    [sys.executable, "-m", "movexd.tools.live", "--socket", str(sock),
+                     "--port", "0", "--rate", f"{LIVE_RATE_HZ:g}"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            elif consumer == "lsl":
+                others.append(subprocess.Popen([sys.executable, "-c", LSL_INLET, stream],
+                                               stdout=subprocess.DEVNULL,
+                                               stderr=subprocess.PIPE, text=True))
             time.sleep(WARMUP_S)
             steady0 = time.monotonic_ns()
             _sim_command(mcu, "stats reset")  # the board's figures over the steady part only
             time.sleep(seconds)
             board = _sim_command(mcu, "stats")
             steady1 = time.monotonic_ns()
+            for q in others:
+                if q.poll() is not None:  # a consumer that died measured nothing
+                    err = (q.stderr.read().strip() if q.stderr else "") or f"exit {q.returncode}"
+                    p.kill()
+                    return {"name": run, "rate_hz": rate, "seconds": seconds,
+                            "error": f"the {consumer} consumer stopped: {err[-200:]}"}
             log, _ = p.communicate(timeout=seconds + 60)
             if p.returncode != 0 or not out.exists():
                 tail = (log.strip().splitlines() or ["?"])[-1]
                 return {"name": run, "rate_hz": rate, "seconds": seconds, "error": tail}
             d = json.loads(out.read_text())
     finally:
-        for q in (mcu, imu):
+        for q in (mcu, imu, *others):
             q.terminate()
             q.wait(5)
     faults = None
@@ -221,6 +256,8 @@ def run_one(run: str, seconds: float) -> dict:
     ref, rate = split_name(run)
     if ref == "movexd":
         return run_movexd(run, rate, seconds)
+    if ref in ("movexd-live", "movexd-lsl"):
+        return run_movexd(run, rate, seconds, consumer=ref.split("-")[1])
     exe = osl_python() if ref == "osl" else sys.executable
     cmd = [exe, str(REFS), ref, "--rate", f"{rate:g}", "--seconds", f"{seconds:g}"]
     try:
@@ -256,6 +293,16 @@ def ratios(runs: list[dict]) -> dict:
             # lateness of C in the same run (floor: at most 2x)
             "max_gap_over_cyclictest_max": round(gap * 1e3 / cmax, 2) if gap and cmax else None,
         }
+        ref = split_name(ours)[0]
+        base = by.get(f"movexd-{rate:g}")
+        if ref in ("movexd-live", "movexd-lsl") and base is not None:
+            r = by[ours]
+            out[ours]["cpu_per_cycle_over_movexd"] = round(
+                r["cpu_us_per_cycle"] / base["cpu_us_per_cycle"], 3)
+            out[ours]["tick_cost_p99_minus_movexd_us"] = round(
+                r["tick_cost_us"]["p99"] - base["tick_cost_us"]["p99"], 1)
+            out[ours]["latency_p99_minus_movexd_us"] = round(
+                r["latency_us"]["p99"] - base["latency_us"]["p99"], 1)
     return out
 
 
@@ -319,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="per run (default 20)")
     ap.add_argument("--only", default=",".join(DEFAULT_RUNS),
                     help="comma-separated runs, REFERENCE-RATE with REFERENCE one of movexd, "
-                         "tick, tick-thread, asyncio, osl, cyclictest (default: %(default)s)")
+                         "movexd-live, movexd-lsl, tick, tick-thread, asyncio, osl, cyclictest "
+                         "(default: %(default)s)")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results.json")
     ap.add_argument("--setup-osl", action="store_true",
                     help="create .venv/osl and install opensourceleg into it, then exit")
@@ -343,6 +391,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: lateness p99 / cyclictest p99 = {rt['lateness_p99_over_cyclictest']}; "
               f"osl period error p99 / ours = {rt['osl_period_error_p99_over_ours']}; "
               f"max command gap / cyclictest max = {rt['max_gap_over_cyclictest_max']}")
+        if "cpu_per_cycle_over_movexd" in rt:
+            print(f"{name}: CPU per cycle / movexd alone = {rt['cpu_per_cycle_over_movexd']}; "
+                  f"tick cost p99 {rt['tick_cost_p99_minus_movexd_us']:+} µs, latency p99 "
+                  f"{rt['latency_p99_minus_movexd_us']:+} µs against movexd alone")
     print(f"wrote {a.out}")
     return 0 if all("error" not in r for r in runs) else 1
 
