@@ -83,6 +83,8 @@ subject:
   body_mass_kg: 75.0         # 20..150 (tau = LOA x body mass x u)
   loa_percent: 0             # 0..loa_max_percent: initial LOA set point
   mode: off                  # must be off: the daemon always starts disarmed
+  unworn: false              # true only while nobody wears the device: allows
+                             #   `movexctl test-torque` (docs/operating.md section 10)
 
 controllers:                 # relative paths are relative to this file's directory
   wop: controllers/wop.yaml

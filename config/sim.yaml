@@ -56,6 +56,7 @@ subject:
   body_mass_kg: 75.0
   loa_percent: 35            # the paper's LOA for the PHI controller
   mode: off
+  unworn: true               # the simulated device: `movexctl test-torque` may be tried
 
 controllers:
   wop: controllers/wop.yaml

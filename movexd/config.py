@@ -29,6 +29,9 @@ from .safeio import CONFIG_YAML, FileRefused, brief, clip, load_yaml
 ACTUATOR_TORQUE_RATING_NM = 12.8
 # LOA can never exceed 100 % of the controller's output, whatever loa_max_percent says.
 LOA_HARD_MAX = 1.0
+# `movexctl test-torque` (the direction and side check on a device nobody wears): small, short.
+TEST_TORQUE_MAX_NM = 2.0
+TEST_TORQUE_MAX_S = 1.0
 
 DEFAULT_CONFIG_PATH = Path("/etc/movexd/movexd.yaml")
 MODES = ("off", "zero", "wop", "phi")
@@ -190,6 +193,7 @@ class SubjectConfig:
     body_mass_kg: float = 75.0
     loa: float = 0.0  # initial target LOA, fraction (file: loa_percent)
     mode: str = "off"  # a daemon always starts disarmed
+    unworn: bool = False  # nobody wears the device: allows test torques (read at start only)
 
 
 @dataclass(frozen=True, slots=True)
@@ -608,11 +612,12 @@ def parse_config(data: Any, base_dir: Path | None = None, *, source: str = "<con
         stop_fade_s=r.number(d, "stop_fade_s", "ramps.", 0.25, 0.01, 0.3, unit="s"),
     )
 
-    d = r.section(data, "subject", "", ("body_mass_kg", "loa_percent", "mode"))
+    d = r.section(data, "subject", "", ("body_mass_kg", "loa_percent", "mode", "unworn"))
     subject = SubjectConfig(
         body_mass_kg=r.number(d, "body_mass_kg", "subject.", 75.0, 20.0, 150.0, unit="kg"),
         loa=r.number(d, "loa_percent", "subject.", 0.0, 0.0, 100.0, unit="%") / 100,
         mode=_mode(r, d, "subject.mode"),
+        unworn=r.boolean(d, "unworn", "subject.", False),
     )
     if subject.loa > limits.loa_max + 1e-12:
         r.bad("subject.loa_percent", round(subject.loa * 100, 6),

@@ -258,6 +258,49 @@ class Daemon:
         return {"wop": str(specs["wop"].path), "phi": str(specs["phi"].path),
                 "crossfade_s": self.cfg.ramps.mode_crossfade_s}
 
+    async def test_torque(self, joint: str, torque_nm: float, seconds: float) -> dict[str, Any]:
+        """A small torque on one hip of a device nobody wears, from off and back to off;
+        returns what the hip did (the operator judges side and direction by it)."""
+        s = self.safety
+        if not self.cfg.subject.unworn:  # judged again by the step, where it applies
+            raise Refused("test_torque needs subject.unworn: true in the configuration (only "
+                          "while nobody wears the device; read at start: set it and restart "
+                          "movexd)")
+        if s.fault is not None:
+            raise Refused(f"faulted ({s.fault.kind.value}: {s.fault.detail}); "
+                          "`movexctl clear` first")
+        if s.target_mode is not Mode.OFF or s.armed:
+            raise Refused(f"test torque only from mode off (disarmed); the daemon is in mode "
+                          f"{s.target_mode.value}: `movexctl disarm` first")
+        args = {"joint": joint, "torque_nm": torque_nm, "seconds": seconds}
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+
+        def start() -> Any:
+            if arming:
+                self.session.mark_armed(self.clock())
+            w = self.cycle.apply_request("test_torque", args)
+            # the step observes it until the command is back at zero (slew in and out)
+            w.on_done = lambda: loop.call_soon_threadsafe(_settle, done, None)
+            return w
+        arming = not self.session.armed
+        if arming:
+            await self.session.arm()
+        watch = await self.run_in_tick(start)
+        try:
+            await asyncio.wait_for(done, seconds + 1.0)
+        except TimeoutError:
+            self.post(self.safety.disarm)
+            raise Refused("the control loop did not finish the test torque (loop stalled?); "
+                          "disarmed") from None
+        if watch.interrupted is not None:
+            raise Refused(f"test torque interrupted ({watch.interrupted}) after "
+                          f"{watch.cycles} cycles")
+        return {"joint": joint, "torque_nm": torque_nm, "seconds": seconds,
+                "peak_command_nm": watch.peak_command_nm,
+                "peak_measured_nm": watch.peak_measured_nm,
+                "moved_rad": watch.moved_rad, "cycles": watch.cycles}
+
     async def calibrate(self, seconds: float = 1.0) -> dict[str, Any]:
         """Standing calibration: the subject stands still and upright; refuses otherwise."""
         s = self.safety

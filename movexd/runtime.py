@@ -777,6 +777,15 @@ class Runtime:
                         for k, v in specs.items()}, message="controller files reloaded")
                 return {**r, "message": f"reloaded {r['wop']} and {r['phi']}: cross-fading "
                                         f"over {shown(r['crossfade_s'], 's')}"}
+            if op == "test_torque":
+                r = await d.test_torque(str(args["joint"]), float(args["torque_nm"]),
+                                        float(args["seconds"]))
+                return {**r, "message": (
+                    f"{r['joint']} hip: {shown(r['torque_nm'], 'N·m')} for "
+                    f"{shown(r['seconds'], 's')}: command peaked at "
+                    f"{shown(round(r['peak_command_nm'], 3), 'N·m')}, the board measured "
+                    f"{shown(round(r['peak_measured_nm'], 3), 'N·m')}; the {r['joint']} hip "
+                    f"moved {math.degrees(r['moved_rad']):+.1f}° (flexion positive); mode off")}
             if op == "calibrate":
                 r = await d.calibrate()
                 n = r["samples"]

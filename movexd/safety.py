@@ -34,7 +34,14 @@ from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 
-from .config import ACTUATOR_TORQUE_RATING_NM, LimitsConfig, PassivityConfig, RampsConfig
+from .config import (
+    ACTUATOR_TORQUE_RATING_NM,
+    TEST_TORQUE_MAX_NM,
+    TEST_TORQUE_MAX_S,
+    LimitsConfig,
+    PassivityConfig,
+    RampsConfig,
+)
 from .passivity import EnergyTank
 from .units import shown
 
@@ -230,6 +237,11 @@ class SafetyLayer:
         self._g_wop = 0.0  # gains (LOA · mass · weight) of the last tick, for the tank
         self._g_phi = 0.0
         self.fade = 1.0  # the leak share's factor in the last command
+        # a test torque (N·m per hip, added to the request before the limits) and the time it
+        # has left; only from off, in zero, on a device nobody wears (the step judges that)
+        self.test_l = self.test_r = 0.0
+        self.test_left_s = 0.0
+        self.test_end: str | None = None  # how the last one ended: completed, disarmed, fault
         if loa:
             self.request_loa(loa)
 
@@ -260,6 +272,12 @@ class SafetyLayer:
             mode = Mode(mode)
         except ValueError:
             raise Refused(f"unknown mode {mode!r}; modes are off, zero, wop, phi") from None
+        if self.testing:
+            if mode is Mode.OFF:
+                self.disarm()
+                return
+            raise Refused(f"a test torque is running (ends within {shown(self.test_left_s, 's')}"
+                          "); wait for it, or disarm")
         if self.fault is not None:
             if mode is Mode.OFF:
                 return
@@ -286,6 +304,46 @@ class SafetyLayer:
     def disarm(self) -> None:
         """Fade to zero within stop_fade_s, then off. Also the SIGTERM path."""
         self.target_mode = Mode.OFF
+        self._end_test("disarmed")
+
+    def start_test_torque(self, joint: str, torque_nm: float, seconds: float) -> None:
+        """From off: arm in zero and add ``torque_nm`` on one hip for ``seconds``, through the
+        limits like any command (slew in and out), then disarm. The caller has checked that
+        nobody wears the device."""
+        if self.fault is not None:
+            raise Refused(f"faulted ({self.fault.kind.value}: {self.fault.detail}); clear first")
+        if self.testing:
+            raise Refused("a test torque is already running")
+        if self.target_mode is not Mode.OFF or self.armed_output:
+            raise Refused(f"test torque only from mode off (disarmed); the daemon is in mode "
+                          f"{self.target_mode.value}: `movexctl disarm` first")
+        if joint not in ("left", "right"):
+            raise Refused(f"joint {joint!r} is unknown: allowed left, right")
+        if not (isinstance(torque_nm, (int, float)) and _isfinite(torque_nm)
+                and 0.0 < abs(torque_nm) <= TEST_TORQUE_MAX_NM):
+            raise Refused(f"test torque {shown(torque_nm, 'N·m')} is out of range: allowed a "
+                          f"nonzero torque from -{TEST_TORQUE_MAX_NM:g} to "
+                          f"{TEST_TORQUE_MAX_NM:g} N·m")
+        if not (isinstance(seconds, (int, float)) and _isfinite(seconds)
+                and 0.0 < seconds <= TEST_TORQUE_MAX_S):
+            raise Refused(f"test torque duration {shown(seconds, 's')} is out of range: allowed "
+                          f"more than 0 and at most {TEST_TORQUE_MAX_S:g} s")
+        self.arm()
+        self.test_l = float(torque_nm) if joint == "left" else 0.0
+        self.test_r = float(torque_nm) if joint == "right" else 0.0
+        self.test_left_s = float(seconds)
+        self.test_end = None
+
+    @property
+    def testing(self) -> bool:
+        """A test torque is being requested (its fade-out after the end is not included)."""
+        return self.test_left_s > 0.0
+
+    def _end_test(self, why: str) -> None:
+        if self.test_left_s > 0.0:
+            self.test_end = why
+        self.test_l = self.test_r = 0.0
+        self.test_left_s = 0.0
 
     def request_loa(self, loa: float) -> None:
         """LOA as a fraction (0.35 = 35 %); refusals say it in percent, as it was asked."""
@@ -342,6 +400,7 @@ class SafetyLayer:
         self.saturation = 1.0
         self.slewed = False
         self._g_wop = self._g_phi = 0.0
+        self._end_test("fault" if self.fault is not None else "cleared")
 
     # the tick
 
@@ -389,6 +448,14 @@ class SafetyLayer:
         if not (_isfinite(req_l) and _isfinite(req_r)):
             self.trip(FaultKind.NAN, f"torque request not finite: ({req_l!r}, {req_r!r})")
             return 0.0, 0.0
+        if self.test_left_s > 0.0:
+            # counted down by the ticks that carry it; at its end, off (the slew takes it out)
+            req_l += self.test_l
+            req_r += self.test_r
+            self.test_left_s -= dt
+            if self.test_left_s <= 0.0:
+                self._end_test("completed")
+                self.disarm()
         self.raw_l, self.raw_r = req_l, req_r
 
         lim = self.torque_limit_nm

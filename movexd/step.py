@@ -44,6 +44,7 @@ from .telemetry.record import (
     FLAG_RELOADING,
     FLAG_SATURATED,
     FLAG_SLEWED,
+    FLAG_TEST_TORQUE,
 )
 
 _isfinite = math.isfinite
@@ -126,6 +127,7 @@ class Stepper:
         self.peak_tau = 0.0
         self.fault_log: list[dict[str, Any]] = []
         self.new_faults: list[dict[str, Any]] = []  # latched since the shell last took them
+        self.test: TestTorqueWatch | None = None  # the last test torque, as it went
 
     # ------------------------------------------------------------------ faults
     def trip(self, kind: FaultKind, detail: str, now_ns: int) -> None:
@@ -189,6 +191,19 @@ class Stepper:
             self._prev_theta = (pl + old.theta_zero_l - new.theta_zero_l,
                                 pr + old.theta_zero_r - new.theta_zero_r)
         self.cal = new
+
+    def _r_test_torque(self, joint: str, torque_nm: float, seconds: float) -> TestTorqueWatch:
+        """A test torque on a device nobody wears (the configuration says so; it is read at
+        start only, so no request can allow it)."""
+        if not self.cfg.subject.unworn:
+            raise Refused("test_torque needs subject.unworn: true in the configuration (only "
+                          "while nobody wears the device; read at start: set it and restart "
+                          "movexd)")
+        self.safety.start_test_torque(joint, torque_nm, seconds)
+        i = 0 if joint == "left" else 1
+        self.test = TestTorqueWatch(joint, torque_nm, seconds,
+                                    (self.theta_l, self.theta_r)[i])
+        return self.test
 
     def _r_reload(self, controllers: dict[str, ControllerSpec]) -> None:
         """New controller files, cross-faded in over ``ramps.mode_crossfade_s``."""
@@ -329,6 +344,10 @@ class Stepper:
         if a > self.peak_tau:
             self.peak_tau = a
         self.cycles += 1
+        tw = self.test
+        if tw is not None and not tw.done:
+            flags |= FLAG_TEST_TORQUE if s.testing else 0
+            tw.observe(self, s)
 
         flags |= ((FLAG_SATURATED if s.saturation < 1.0 else 0)
                   | (FLAG_SLEWED if s.slewed else 0)
@@ -340,6 +359,50 @@ class Stepper:
                 self.tau_meas_l, self.tau_meas_r, s.target_mode.value, s.loa, flags,
                 inp.overruns, s.body_mass_kg, tank.level_j, s.fade, tank.np_l_j, tank.np_r_j,
                 inp.raw_l, inp.raw_r, inp.sample_ns)
+
+
+class TestTorqueWatch:
+    """What a test torque did, observed by the step until its command is back at zero."""
+
+    __slots__ = ("joint", "torque_nm", "seconds", "theta_start", "theta_min", "theta_max",
+                 "peak_command_nm", "peak_measured_nm", "cycles", "done", "interrupted",
+                 "on_done")
+
+    def __init__(self, joint: str, torque_nm: float, seconds: float, theta: float) -> None:
+        self.joint, self.torque_nm, self.seconds = joint, torque_nm, seconds
+        self.theta_start = self.theta_min = self.theta_max = theta
+        self.peak_command_nm = self.peak_measured_nm = 0.0  # signed, largest magnitude
+        self.cycles = 0
+        self.done = False
+        self.interrupted: str | None = None
+        self.on_done: Callable[[], Any] | None = None  # called once, in the cycle thread
+
+    def observe(self, st: Stepper, s: SafetyLayer) -> None:
+        left = self.joint == "left"
+        th = st.theta_l if left else st.theta_r
+        cmd = st.tau_l if left else st.tau_r
+        meas = st.tau_meas_l if left else st.tau_meas_r
+        self.theta_min = min(self.theta_min, th)
+        self.theta_max = max(self.theta_max, th)
+        if abs(cmd) > abs(self.peak_command_nm):
+            self.peak_command_nm = cmd
+        if _isfinite(meas) and abs(meas) > abs(self.peak_measured_nm):
+            self.peak_measured_nm = meas
+        self.cycles += 1
+        if s.fault is not None:
+            self.interrupted = f"fault {s.fault.kind.value}: {s.fault.detail}"
+        elif not s.testing and s.test_end not in (None, "completed"):
+            self.interrupted = str(s.test_end)
+        if not (s.testing or s.armed_output):  # a fault zeroes it at once
+            self.done = True
+            if self.on_done is not None:
+                self.on_done()
+
+    @property
+    def moved_rad(self) -> float:
+        """The largest excursion from the starting angle, signed (flexion positive)."""
+        up, down = self.theta_max - self.theta_start, self.theta_start - self.theta_min
+        return up if up >= down else -down
 
 
 def _blend(old: tuple[float, ...], new: tuple[float, ...], w: float) -> tuple[float, ...]:

@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from movexd.config import TEST_TORQUE_MAX_NM, TEST_TORQUE_MAX_S
 from movexd.units import shown
 
 __all__ = ["MODES", "OPS", "ArgSpec", "SchemaError", "validate_args", "validate_request",
@@ -22,10 +23,7 @@ __all__ = ["MODES", "OPS", "ArgSpec", "SchemaError", "validate_args", "validate_
 MODES = ("off", "zero", "wop", "phi")
 LOA_MIN_PERCENT, LOA_MAX_PERCENT = 0.0, 100.0
 MASS_MIN_KG, MASS_MAX_KG = 20.0, 150.0
-# `test-torque` (direction and side check on a device nobody wears): small and short.
 JOINTS = ("left", "right")
-TEST_TORQUE_MAX_NM = 2.0
-TEST_TORQUE_MAX_S = 1.0
 TELEMETRY_MAX_SAMPLES = 2000
 MAX_ARGS = 8
 

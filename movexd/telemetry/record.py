@@ -66,10 +66,12 @@ FLAG_JOINT_NEW = 64    # a new joint pair this tick (else the last one held)
 FLAG_IMU_NEW = 128     # a new IMU sample this tick
 FLAG_IMU_INVALID = 256  # ... and it was invalid (NaN, valid flag 0, filter not running)
 FLAG_RELOADING = 512   # new controller files are fading in
+FLAG_TEST_TORQUE = 1024  # a test torque (movexctl test-torque) is in the command
 FLAG_NAMES = {FLAG_SATURATED: "saturated", FLAG_SLEWED: "slewed", FLAG_FAULT: "fault",
               FLAG_IMU_VALID: "imu_valid", FLAG_MCU_ARMED: "mcu_armed",
               FLAG_CROSSFADE: "crossfade", FLAG_JOINT_NEW: "joint_new", FLAG_IMU_NEW: "imu_new",
-              FLAG_IMU_INVALID: "imu_invalid", FLAG_RELOADING: "reloading"}
+              FLAG_IMU_INVALID: "imu_invalid", FLAG_RELOADING: "reloading",
+              FLAG_TEST_TORQUE: "test_torque"}
 INDEX = {name: i for i, name in enumerate(FIELDS)}
 
 # Units of the tick fields (and of fields a newer daemon appends), for exports and streams.
